@@ -1,0 +1,234 @@
+"""NavEnv: goal-driven visual navigation of a planar robot in an MJX world (Brax-style, one env).
+
+Pure functions of a `State` (users vmap them): `reset(key)`, `reset_to(key, pose, goal_xy)`,
+`step(state, action)`; `command(action)` maps a in [-1, 1]^2 to (v, omega). One step:
+1. (v, omega) = command(action); `physics_substeps` mjx.steps with velocity targets
+   (v cos yaw, v sin yaw, omega), yaw refreshed each substep;
+2. after every substep the footprint clearance is checked; at the first substep below
+   `collision_margin` the robot is put back to the previous (clear) substep with zero
+   velocity and the step is a collision — so the robot is never inside an obstacle;
+3. reward r_h + r_a + r_g + r_c (+ r_s), success within goal_radius (collision wins when
+   both happen), time-out after max_steps = truncation (done = 1, truncation = 1);
+4. a new fisheye frame (noise from the state's key) is appended to the frame stack.
+The env does not reset itself: wrap it in `envs.wrappers.AutoReset` for training.
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from flax import struct
+from mujoco import mjx
+
+from envs.camera import FisheyeCamera
+from envs.collision import footprint_clearance
+from envs.env_config import EnvConfig
+from envs.mjcf import build_model
+from envs.raycast import Renderer
+from envs.reward import goal_state, reward, wrap_angle
+from envs.sampling import EpisodeSampler
+from envs.world import World, load_world, world_arrays
+from gtrl_jax import configs
+from gtrl_jax.errors import GTRLError
+
+
+@struct.dataclass
+class State:
+    """Brax's State fields: pipeline_state is the mjx.Data; done, reward are float32."""
+    pipeline_state: Any
+    obs: dict
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict = struct.field(default_factory=dict)
+    info: dict = struct.field(default_factory=dict)
+
+
+class Transition(NamedTuple):
+    """What one control step produced before the observation is rendered."""
+    data: Any
+    pose: jax.Array
+    dist: jax.Array
+    omega: jax.Array
+    steps: jax.Array
+    success: jax.Array
+    collision: jax.Array
+    truncation: jax.Array
+    done: jax.Array
+    reward: jax.Array
+    metrics: dict
+    key: jax.Array
+    key_noise: jax.Array
+    key_reset: jax.Array
+
+
+class NavEnv:
+    """One navigation env for a world and an EnvConfig (see the module docstring)."""
+
+    def __init__(self, world: World, config: EnvConfig):
+        if not isinstance(config, EnvConfig):
+            raise GTRLError(f"config must be an EnvConfig, got {type(config).__name__}")
+        self.world, self.config = load_world(world), config
+        self.arrays = world_arrays(self.world)
+        cfg = config
+        self.mj_model, self.mjx_model, self.robot_body = build_model(
+            self.world, cfg.dt / cfg.physics_substeps, (cfg.footprint_length, cfg.footprint_width))
+        self.camera = FisheyeCamera(cfg.image_width, cfg.image_height, cfg.fov_deg,
+                                    cfg.camera_forward, cfg.camera_height)
+        self.renderer = Renderer(self.camera, self.arrays, cfg.raycaster, cfg.channels,
+                                 cfg.image_noise_std, self.mjx_model, self.robot_body)
+        self.sampler = EpisodeSampler(self.world, cfg)
+        self._data0 = self._initial_data()
+
+    def _initial_data(self):
+        mj_data = mujoco.MjData(self.mj_model)
+        mujoco.mj_forward(self.mj_model, mj_data)
+        return mjx.put_data(self.mj_model, mj_data)
+
+    # ------------------------------------------------------------------ sizes (Brax API)
+    @property
+    def observation_size(self) -> dict:
+        cfg = self.config
+        return {"image": (cfg.image_height, cfg.image_width, cfg.channels * cfg.frames), "goal": (2,)}
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def dt(self) -> float:
+        return self.config.dt
+
+    @property
+    def unwrapped(self) -> "NavEnv":
+        return self
+
+    # ------------------------------------------------------------------ public API
+    def command(self, action):
+        """(v, omega) for action in [-1, 1]^2 (clipped): v = (a0 + 1) / 2 v_max, omega = a1 omega_max."""
+        a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+        return 0.5 * (a[..., 0] + 1.0) * self.config.v_max, a[..., 1] * self.config.omega_max
+
+    def reset(self, key) -> State:
+        """A new episode: random free start pose and goal."""
+        key, k_episode = jax.random.split(key)
+        pose, goal = self.sampler.sample(k_episode)
+        return self.reset_to(key, pose, goal)
+
+    def reset_to(self, key, pose, goal_xy) -> State:
+        """A new episode at pose (x, y, yaw) with goal (x, y); the pose is not checked."""
+        pose = jnp.asarray(pose, jnp.float32).at[2].set(wrap_angle(jnp.asarray(pose, jnp.float32)[2]))
+        goal = jnp.asarray(goal_xy, jnp.float32)
+        key, k_noise = jax.random.split(key)
+        data = self.data_at(pose)
+        obs = self.observe(k_noise, pose, goal, data)
+        dist = jnp.linalg.norm(goal - pose[:2])
+        zero = jnp.float32(0.0)
+        info = {"pose": pose, "goal_xy": goal, "success": zero, "collision": zero,
+                "truncation": zero, "steps": jnp.int32(0), "key": key,
+                "prev_dist": dist, "prev_omega": zero}
+        metrics = {"distance": dist, "clearance": self.clearance(pose),
+                   "r_h": zero, "r_a": zero, "r_g": zero, "r_c": zero, "r_s": zero}
+        return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    def step(self, state: State, action) -> State:
+        """One control step (no auto-reset: a done state keeps stepping)."""
+        tr = self.transition(state, action)
+        obs = self.observe(tr.key_noise, tr.pose, state.info["goal_xy"], tr.data, state.obs["image"])
+        return self.pack(state, tr, obs, tr.data, tr.pose, state.info["goal_xy"], tr.steps, tr.dist, tr.omega)
+
+    # ------------------------------------------------------------------ building blocks
+    def clearance(self, pose):
+        """Footprint clearance (m) at pose (..., 3): exact distance, <= 0 when overlapping."""
+        return footprint_clearance(self.arrays, pose, self.config.footprint_length,
+                                   self.config.footprint_width)
+
+    def data_at(self, pose, data=None, where=True):
+        """mjx.Data at rest at pose (where `where` holds; `data` elsewhere).
+
+        Only the state variables qpos/qvel/ctrl/time are set — derived fields (xpos, ...) are
+        those of the last mjx.step (or of the model's reference pose) and refresh at the next
+        one; the world's geoms are static, so their poses in it are always valid."""
+        base = self._data0 if data is None else data
+        z = jnp.zeros(3, jnp.float32)
+        pick = lambda new, old: jnp.where(where, new, old)
+        return base.replace(qpos=pick(pose, base.qpos), qvel=pick(z, base.qvel),
+                            ctrl=pick(z, base.ctrl), time=pick(jnp.float32(0.0), base.time))
+
+    def observe(self, key, pose, goal, data, prev_image=None, first=None):
+        """obs dict at pose: the new frame stacked onto prev_image (or repeated if none/first)."""
+        cfg = self.config
+        frame = self.renderer.render(pose, key, data)
+        repeated = jnp.tile(frame, (1, 1, cfg.frames))
+        if prev_image is None:
+            image = repeated
+        else:
+            image = jnp.concatenate([prev_image[..., cfg.channels:], frame], axis=-1)
+            if first is not None:
+                image = jnp.where(first, repeated, image)
+        return {"image": image, "goal": goal_state(pose, goal, cfg.lambda_goal)}
+
+    def physics(self, data, v, omega):
+        """physics_substeps mjx.steps, stopping at the last clear substep. -> (data, collided, clearance).
+
+        A halted robot keeps its last clear qpos with qvel = 0 (its derived fields stay those
+        of the rejected substep until the next mjx.step; see `data_at`)."""
+        cfg, model = self.config, self.mjx_model
+        zero3 = jnp.zeros(3, jnp.float32)
+
+        def substep(carry, _):
+            d, stopped, clear = carry
+            yaw = d.qpos[2]
+            ctrl = jnp.stack([v * jnp.cos(yaw), v * jnp.sin(yaw), omega]).astype(jnp.float32)
+            nd = mjx.step(model, d.replace(ctrl=ctrl))
+            new_clear = self.clearance(nd.qpos)
+            hit = ~stopped & (new_clear < cfg.collision_margin)
+            halt = stopped | hit
+            # halted: keep the last clear pose at rest (state variables only, see data_at)
+            d = nd.replace(qpos=jnp.where(halt, d.qpos, nd.qpos), qvel=jnp.where(halt, zero3, nd.qvel),
+                           time=jnp.where(halt, d.time, nd.time))
+            return (d, halt, jnp.where(halt, clear, new_clear)), None
+
+        init = (data, jnp.bool_(False), self.clearance(data.qpos))
+        # unrolled: a short device-side while loop would sync with the host every substep on GPU
+        (data, collided, clear), _ = jax.lax.scan(substep, init, None, length=cfg.physics_substeps,
+                                                  unroll=True)
+        return data, collided, clear
+
+    def transition(self, state: State, action) -> Transition:
+        """Physics, flags and reward of one step; the observation is left to the caller."""
+        cfg, info = self.config, state.info
+        key, k_noise, k_reset = jax.random.split(info["key"], 3)
+        v, omega = self.command(action)
+        data, collision, clear = self.physics(state.pipeline_state, v, omega)
+        q = data.qpos
+        pose = jnp.stack([q[0], q[1], wrap_angle(q[2])])
+        dist = jnp.linalg.norm(info["goal_xy"] - pose[:2])
+        success = (dist <= cfg.goal_radius) & ~collision
+        steps = info["steps"] + 1
+        truncation = (steps >= cfg.max_steps) & ~success & ~collision
+        r, terms = reward(info["prev_dist"], dist, v, omega, info["prev_omega"], success, collision, cfg)
+        f = lambda b: b.astype(jnp.float32)
+        metrics = {"distance": dist, "clearance": clear, **terms}
+        return Transition(data=data, pose=pose, dist=dist, omega=omega, steps=steps,
+                          success=f(success), collision=f(collision), truncation=f(truncation),
+                          done=f(success | collision | truncation), reward=r, metrics=metrics,
+                          key=key, key_noise=k_noise, key_reset=k_reset)
+
+    def pack(self, state, tr: Transition, obs, data, pose, goal, steps, prev_dist, prev_omega) -> State:
+        """The next State: flags and reward from the transition, pose/goal/obs as given."""
+        info = {**state.info, "pose": pose, "goal_xy": goal, "success": tr.success,
+                "collision": tr.collision, "truncation": tr.truncation, "steps": steps,
+                "key": tr.key, "prev_dist": prev_dist, "prev_omega": prev_omega}
+        return state.replace(pipeline_state=data, obs=obs, reward=tr.reward, done=tr.done,
+                             metrics={**state.metrics, **tr.metrics}, info=info)
+
+
+def make_env(world: "str | World" = "lab", config: EnvConfig | None = None, **overrides) -> NavEnv:
+    """NavEnv for a world name/path/World; `overrides` replace EnvConfig fields by name."""
+    config = configs.replace(config or EnvConfig(), **overrides) if overrides else (config or EnvConfig())
+    return NavEnv(world, config)
+
+
+__all__ = ["NavEnv", "State", "Transition", "make_env"]

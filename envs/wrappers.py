@@ -1,0 +1,75 @@
+"""Wrappers: AutoReset (a NEW random start and goal every episode) and VmapWrapper.
+
+Brax's own AutoResetWrapper swaps in the state of the first reset, so every episode of an
+env would replay the same start and goal; AutoReset instead samples a fresh (start, goal)
+from the step's key whenever the step ends an episode. It renders exactly once per step:
+on done, the returned state's obs is the FIRST observation of the new episode (frame
+repeated `frames` times), while reward, done, success, collision and truncation describe
+the step that just ended (Brax's convention). The ended episode's last image is not
+rendered — that would double the rendering cost; a learner that bootstraps time-outs
+should drop transitions with info['truncation'] = 1 or treat them as it sees fit.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs.nav_env import NavEnv, State
+
+
+class Wrapper:
+    """Forwards everything it does not override to the wrapped env."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, key) -> State:
+        return self.env.reset(key)
+
+    def step(self, state: State, action) -> State:
+        return self.env.step(state, action)
+
+    @property
+    def unwrapped(self) -> NavEnv:
+        return self.env.unwrapped
+
+
+class AutoReset(Wrapper):
+    """Step; where the step ended an episode, start a new one with a fresh start and goal.
+
+    Wrap the single NavEnv (it uses the env's building blocks) and vmap outside:
+    `jax.vmap(AutoReset(env).step)` or `VmapWrapper(AutoReset(env), batch_size)`."""
+
+    def step(self, state: State, action) -> State:
+        env = self.env.unwrapped
+        tr = env.transition(state, action)
+        start, goal = env.sampler.sample(tr.key_reset)
+        done = tr.done > 0
+        pose = jnp.where(done, start, tr.pose)
+        goal = jnp.where(done, goal, state.info["goal_xy"])
+        data = env.data_at(start, tr.data, where=done)
+        obs = env.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=done)
+        steps = jnp.where(done, 0, tr.steps)
+        prev_dist = jnp.where(done, jnp.linalg.norm(goal - start[:2]), tr.dist)
+        prev_omega = jnp.where(done, 0.0, tr.omega)
+        return env.pack(state, tr, obs, data, pose, goal, steps, prev_dist, prev_omega)
+
+
+class VmapWrapper(Wrapper):
+    """Batches reset/step over a leading env axis; reset takes one key (split into
+    `batch_size`) or a batch of keys."""
+
+    def __init__(self, env, batch_size: int | None = None):
+        super().__init__(env)
+        self.batch_size = batch_size
+
+    def reset(self, key) -> State:
+        if self.batch_size is not None:
+            key = jax.random.split(key, self.batch_size)
+        return jax.vmap(self.env.reset)(key)
+
+    def step(self, state: State, action) -> State:
+        return jax.vmap(self.env.step)(state, action)

@@ -1,0 +1,161 @@
+"""The paper's evaluation protocol: fixed start/goal sets, deterministic policy, all envs at once.
+
+For a world, evaluation seed s (0..num_seeds-1) and episode e (0..episodes-1), the episode
+starts from `env.reset(evaluation_key(world, s, e))`: the start pose and goal depend only on the
+world's name, s and e, never on the policy or the run, so every policy meets the same
+`num_seeds × episodes` pairs (paper: 20 × 50). All episodes run in parallel, one env each,
+with the deterministic action tanh(mean), until each ends once (goal, collision or time-out;
+no auto-reset).
+
+Per evaluation seed: success, collision and time-out rates and mean return over its episodes;
+path length (m) and time (s = steps × dt) averaged over its *successful* episodes (NaN when it
+has none), as the paper reports them for reached goals.
+"""
+from __future__ import annotations
+
+import json
+import math
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gtrl_jax.configs import check
+
+EVAL_SEED_BASE = 1_000_003    # keeps evaluation keys away from training seeds 0, 1, 2, ...
+RATES = ("success", "collision", "timeout")
+
+
+def world_tag(world: str) -> int:
+    """A stable 31-bit number per world name (crc32), so each world has its own fixed set."""
+    return zlib.crc32(str(world).encode("utf-8")) & 0x7FFFFFFF
+
+
+def evaluation_keys(world: str, num_seeds: int, episodes: int) -> jax.Array:
+    """PRNG keys (num_seeds, episodes, 2) of the fixed evaluation set of `world`."""
+    check(num_seeds >= 1 and episodes >= 1,
+          f"need >= 1 evaluation seed and episode, got {num_seeds} x {episodes}")
+    base = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED_BASE), world_tag(world))
+    per_seed = jax.vmap(lambda s: jax.random.fold_in(base, s))(jnp.arange(num_seeds))
+    return jax.vmap(lambda k: jax.vmap(lambda e: jax.random.fold_in(k, e))(
+        jnp.arange(episodes)))(per_seed)
+
+
+def rollout(env, nets, params, keys, max_steps: int):
+    """Run one deterministic episode per key (flat (N, 2) keys); returns per-episode arrays."""
+    start = jax.vmap(env.reset)(keys)
+
+    def step(carry, _):
+        state, active, ret, length, path, outcome = carry
+        action = nets.deterministic_action(params, state.obs)
+        nxt = jax.vmap(env.step)(state, action)
+        done = (nxt.done > 0) & active
+        moved = jnp.linalg.norm(nxt.info["pose"][:, :2] - state.info["pose"][:, :2], axis=-1)
+        ret = ret + jnp.where(active, nxt.reward, 0.0)
+        path = path + jnp.where(active, moved, 0.0)
+        length = length + active.astype(jnp.int32)
+        code = jnp.where(nxt.info["success"] > 0, 1, jnp.where(nxt.info["collision"] > 0, 2, 3))
+        outcome = jnp.where(done, code, outcome)
+        # Keep the finished env's last state so nothing past its end is ever counted.
+        state = jax.tree_util.tree_map(
+            lambda n, s: jnp.where(active.reshape(active.shape + (1,) * (n.ndim - 1)), n, s),
+            nxt, state)
+        return (state, active & ~done, ret, length, path, outcome), None
+
+    n = keys.shape[0]
+    zeros = jnp.zeros((n,), jnp.float32)
+    carry = (start, jnp.ones((n,), bool), zeros, jnp.zeros((n,), jnp.int32), zeros,
+             jnp.zeros((n,), jnp.int32))
+    (_, active, ret, length, path, outcome), _ = jax.lax.scan(step, carry, None, length=max_steps)
+    return {"return": ret, "steps": length, "path_length": path, "outcome": outcome,
+            "unfinished": active, "start_pose": start.info["pose"], "goal_xy": start.info["goal_xy"]}
+
+
+_RUNNERS: dict = {}
+
+
+def _runner(env, nets, max_steps, jit_options):
+    """One jitted rollout per (env, networks, horizon): every agent reuses its compilation."""
+    key = (id(env), id(nets), max_steps, repr(jit_options))
+    if key not in _RUNNERS:
+        _RUNNERS[key] = (env, nets, jax.jit(lambda p, k: rollout(env, nets, p, k, max_steps),
+                                            **(jit_options or {})))
+    return _RUNNERS[key][2]
+
+
+def summarise(episodes: dict, num_seeds: int, per_seed: int, dt: float) -> list[dict]:
+    """Per-evaluation-seed statistics from flat per-episode numpy arrays."""
+    rows = []
+    for s in range(num_seeds):
+        sl = slice(s * per_seed, (s + 1) * per_seed)
+        outcome = episodes["outcome"][sl]
+        ok = outcome == 1
+        row = {"seed": s, "episodes": per_seed,
+               "success": float(np.mean(ok)), "collision": float(np.mean(outcome == 2)),
+               "timeout": float(np.mean((outcome == 3) | (outcome == 0))),
+               "return": float(np.mean(episodes["return"][sl])),
+               "path_length": float(np.mean(episodes["path_length"][sl][ok])) if ok.any() else math.nan,
+               "time_s": float(np.mean(episodes["steps"][sl][ok]) * dt) if ok.any() else math.nan}
+        rows.append(row)
+    return rows
+
+
+def evaluate(env, nets, params, world: str, max_steps: int, dt: float, num_seeds: int = 20,
+             episodes: int = 50, jit_options: dict | None = None) -> dict:
+    """The protocol for one policy (`params` of one agent). Returns a JSON-ready dict."""
+    keys = evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
+    out = _runner(env, nets, max_steps, jit_options)(params, keys)
+    out = jax.tree_util.tree_map(np.asarray, out)
+    rows = summarise(out, num_seeds, episodes, dt)
+    return {"world": world, "num_seeds": num_seeds, "episodes_per_seed": episodes,
+            "per_seed": rows, "summary": aggregate(rows),
+            "unfinished_episodes": int(out["unfinished"].sum()),
+            "start_pose": out["start_pose"].tolist(), "goal_xy": out["goal_xy"].tolist()}
+
+
+def aggregate(rows: list[dict]) -> dict:
+    """Mean and std over evaluation seeds of every per-seed statistic."""
+    out = {}
+    for key in RATES + ("return", "path_length", "time_s"):
+        v = np.array([r[key] for r in rows], np.float64)
+        ok = np.isfinite(v)
+        out[key] = {"mean": float(v[ok].mean()) if ok.any() else math.nan,
+                    "std": float(v[ok].std()) if ok.any() else math.nan}
+    return out
+
+
+def format_table(results: list[dict], labels: list[str]) -> str:
+    """Plain-text table: one block per policy (per-seed rows, then mean and std over seeds)."""
+    keys = RATES + ("return", "path_length", "time_s")
+    head = f"{'seed':>6} {'success':>8} {'collision':>9} {'timeout':>8} {'return':>9} " \
+           f"{'path m':>7} {'time s':>7}"
+
+    def line(name, v):
+        return (f"{name:>6} {v['success']:>8.2f} {v['collision']:>9.2f} {v['timeout']:>8.2f} "
+                f"{v['return']:>9.1f} {v['path_length']:>7.2f} {v['time_s']:>7.1f}")
+
+    lines = []
+    for label, res in zip(labels, results):
+        lines.append(f"{label}: world {res['world']}, {res['num_seeds']} seeds x "
+                     f"{res['episodes_per_seed']} episodes (path/time: successful episodes)")
+        lines.append(head)
+        lines += [line(str(r["seed"]), r) for r in res["per_seed"]]
+        s = res["summary"]
+        lines.append(line("mean", {k: s[k]["mean"] for k in keys}))
+        lines.append(line("std", {k: s[k]["std"] for k in keys}))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_json(path, payload) -> None:
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [clean(v) for v in x]
+        return x
+    with open(path, "w") as f:
+        json.dump(clean(payload), f, indent=1)

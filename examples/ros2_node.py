@@ -1,0 +1,96 @@
+"""ROS 2 node that drives a robot with an exported GTRL policy (numpy only + rclpy).
+
+    python examples/ros2_node.py --policy policy.npz --goal 3.0 -2.0 \
+        --image-topic /camera/image_raw --odom-topic /odom
+
+Subscribes to a camera (sensor_msgs/Image, rgb8 or bgr8) and odometry (nav_msgs/Odometry) with
+sensor-data QoS, and publishes geometry_msgs/Twist on /cmd_vel at 10 Hz through `RobotLoop`,
+which sends zero velocity when either input is older than --stale-after seconds or anything fails.
+rclpy is imported here only, so the rest of the runtime needs no ROS.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import numpy as np
+
+from gtrl_jax.inference import load
+from gtrl_jax.robot import RobotLoop
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", required=True, help="policy.npz written by `gtrl export`")
+    ap.add_argument("--goal", type=float, nargs=2, required=True, metavar=("X", "Y"),
+                    help="goal point in the odometry frame, metres")
+    ap.add_argument("--image-topic", default="/camera/image_raw")
+    ap.add_argument("--odom-topic", default="/odom")
+    ap.add_argument("--cmd-topic", default="/cmd_vel")
+    ap.add_argument("--rate", type=float, default=10.0, help="decisions per second")
+    ap.add_argument("--stale-after", type=float, default=0.5, help="seconds before an input is stale")
+    args = ap.parse_args(argv)
+
+    import rclpy  # only here: the runtime itself never needs ROS
+    from geometry_msgs.msg import Twist
+    from nav_msgs.msg import Odometry
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    policy = load(args.policy)
+    rclpy.init()
+    node = Node("gtrl_policy")
+    latest = {"frame": None, "pose": None}
+
+    def now() -> float:
+        return node.get_clock().now().nanoseconds * 1e-9
+
+    def stamp(msg) -> float:
+        return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+    def on_image(msg: Image) -> None:
+        if msg.encoding not in ("rgb8", "bgr8"):
+            node.get_logger().error(f"unsupported image encoding {msg.encoding}")
+            return
+        img = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)[:, : msg.width * 3]
+        img = img.reshape(msg.height, msg.width, 3)
+        latest["frame"] = (img[..., ::-1] if msg.encoding == "bgr8" else img, stamp(msg))
+
+    def on_odom(msg: Odometry) -> None:
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+        latest["pose"] = ((p.x, p.y, yaw), stamp(msg))
+
+    node.create_subscription(Image, args.image_topic, on_image, qos_profile_sensor_data)
+    node.create_subscription(Odometry, args.odom_topic, on_odom, qos_profile_sensor_data)
+    pub = node.create_publisher(Twist, args.cmd_topic, 10)
+
+    def get(name):
+        if latest[name] is None:
+            raise TimeoutError(f"no {name} received yet")
+        return latest[name]
+
+    def send(v: float, omega: float) -> None:
+        msg = Twist()
+        msg.linear.x, msg.angular.z = float(v), float(omega)
+        pub.publish(msg)
+
+    loop = RobotLoop(policy, lambda: get("frame"), lambda: get("pose"), send, args.goal,
+                     rate_hz=args.rate, stale_after_s=args.stale_after, clock=now,
+                     on_error=lambda e: node.get_logger().warn(str(e), throttle_duration_sec=1.0))
+    node.create_timer(1.0 / args.rate, loop.tick)
+    try:
+        rclpy.spin(node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        send(0.0, 0.0)
+        node.destroy_node()
+        rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

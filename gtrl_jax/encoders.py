@@ -1,0 +1,226 @@
+"""Image + goal encoders in Flax: GoT (the paper's), a class-token ViT and the reference ConvNet.
+
+Every encoder takes the env's observation dict
+    {"image": uint8 (B, H, W, C*K), newest frame in the last C channels,
+     "goal":  float32 (B, goal_dim)}
+and returns a latent (B, L). Pixels stay uint8 until here; the encoder divides by 255.
+
+Patch order (the numpy robot runtime must replicate it exactly): the image is cut into
+`grid = (rows, cols)` patches of (ph, pw) = (H // rows, W // cols) pixels, patches numbered
+row-major (patch r*cols + c covers rows r*ph.., cols c*pw..), each patch flattened in
+(ph, pw, C*K) order (pixel row, pixel column, channel): the reference code's einops
+'b c (h p1) (w p2) -> b (h w) (p1 p2 c)'.
+
+Transformer (GoT and ViT): tokens x_0 = [t_0; E p_1; ...; E p_P] + pos, then per block
+    x = x + Out(MSA(LN1 x)),  x = x + W2 GELU(W1 LN2 x)
+with MSA: [q | k | v] = x Wqkv (no bias; q, k, v each heads*head_dim wide, head h uses columns
+h*head_dim:(h+1)*head_dim of each), A_h = softmax(q_h k_h^T / sqrt(head_dim)) over keys,
+out = concat_h(A_h v_h) Wout + b. GoT: t_0 = Linear(goal) (the goal token), latent = LN(x_0).
+ViT: t_0 = learned class token (or no extra token with mean pooling); latent = [LN(readout),
+Linear(goal)]. `apply(..., return_attention=True)` gives (latent, attention), attention a
+tuple with one (B, heads, T, T) array per block from the same forward pass.
+
+Init as the reference PyTorch code: Xavier-uniform Linear weights, PyTorch-default biases
+U(±1/sqrt(fan_in)), PyTorch-default Conv2d weights/biases U(±1/sqrt(fan_in)), position
+embeddings and class token N(0, 1), LayerNorm scale 1 / bias 0.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from gtrl_jax.errors import GTRLError
+from gtrl_jax.inference import sincos_posemb  # numpy; shared with the robot runtime
+from gtrl_jax.model_config import ModelConfig
+
+__all__ = ["ModelConfig", "GoT", "ViT", "ConvNet", "make_encoder", "check_observation",
+           "patchify", "sincos_posemb", "dummy_observation"]
+
+
+def _torch_uniform(key, shape, fan_in, dtype=jnp.float32):
+    """U(-1/sqrt(fan_in), 1/sqrt(fan_in)): PyTorch's default Linear bias and Conv2d init."""
+    bound = 1.0 / math.sqrt(fan_in)
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+
+class Linear(nn.Module):
+    """y = x W + b with the reference init (Xavier-uniform W, PyTorch-default b)."""
+    features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        fan_in = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.xavier_uniform(), (fan_in, self.features))
+        y = jnp.dot(x, kernel)
+        if self.use_bias:
+            y = y + self.param("bias", _torch_uniform, (self.features,), fan_in)
+        return y
+
+
+class Conv(nn.Module):
+    """Unpadded ('VALID') square conv, NHWC, kernel (k, k, in, out), PyTorch-default init."""
+    features: int
+    kernel_size: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x):
+        k, c_in = self.kernel_size, x.shape[-1]
+        fan_in = c_in * k * k
+        kernel = self.param("kernel", _torch_uniform, (k, k, c_in, self.features), fan_in)
+        bias = self.param("bias", _torch_uniform, (self.features,), fan_in)
+        y = jax.lax.conv_general_dilated(x, kernel, (self.stride, self.stride), "VALID",
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return y + bias
+
+
+def check_observation(obs, cfg: ModelConfig):
+    """Validate an observation dict against the config; return (image uint8, goal float32).
+
+    Runs at trace time (shapes and dtypes are static), so it costs nothing under jit."""
+    if not isinstance(obs, Mapping) or "image" not in obs or "goal" not in obs:
+        raise GTRLError("observation must be a dict with 'image' (uint8 (B, H, W, C*K)) and "
+                        f"'goal' (float (B, {cfg.goal_dim})), got {type(obs).__name__}"
+                        + (f" with keys {sorted(obs)}" if isinstance(obs, Mapping) else ""))
+    image, goal = obs["image"], obs["goal"]
+    want = (cfg.image_height, cfg.image_width, cfg.in_channels)
+    if jnp.dtype(image.dtype) != jnp.uint8:
+        raise GTRLError(f"observation image must be uint8 raw pixels (the encoder divides by "
+                        f"255), got dtype {image.dtype}; do not normalise it beforehand")
+    if image.ndim != 4 or tuple(image.shape[1:]) != want:
+        raise GTRLError(f"observation image must have shape (B, {want[0]}, {want[1]}, {want[2]}) "
+                        f"= (batch, H, W, channels*frames), got {tuple(image.shape)}; add a batch "
+                        f"axis or fix image_height/image_width/channels/frames in ModelConfig")
+    if not jnp.issubdtype(goal.dtype, jnp.floating):
+        raise GTRLError(f"observation goal must be floating point, got dtype {goal.dtype}")
+    if goal.ndim != 2 or goal.shape != (image.shape[0], cfg.goal_dim):
+        raise GTRLError(f"observation goal must have shape (B, {cfg.goal_dim}) with the image's "
+                        f"batch B={image.shape[0]}, got {tuple(goal.shape)}")
+    return image, goal.astype(jnp.float32)
+
+
+def dummy_observation(cfg: ModelConfig, batch: int = 1) -> dict:
+    """Zero observation of the config's shapes (for init and shape inference)."""
+    return {"image": jnp.zeros((batch, cfg.image_height, cfg.image_width, cfg.in_channels),
+                               jnp.uint8),
+            "goal": jnp.zeros((batch, cfg.goal_dim), jnp.float32)}
+
+
+def patchify(image, cfg: ModelConfig):
+    """uint8 (B, H, W, C) -> float32 (B, rows*cols, ph*pw*C) in [0, 1], row-major patches."""
+    b = image.shape[0]
+    rows, cols = cfg.grid
+    ph, pw = cfg.patch_size
+    x = image.astype(jnp.float32) / 255.0
+    x = x.reshape(b, rows, ph, cols, pw, cfg.in_channels)
+    x = x.transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, rows * cols, ph * pw * cfg.in_channels)
+
+
+def _layer_norm(cfg: ModelConfig, name: str):
+    # use_fast_variance=False: E[(x-mu)^2] as PyTorch, not E[x^2]-mu^2 (cancellation).
+    return nn.LayerNorm(epsilon=cfg.ln_eps, use_fast_variance=False, name=name)
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block; returns (tokens, attention (B, heads, T, T))."""
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, x):
+        cfg = self.cfg
+        b, t, _ = x.shape
+        inner = cfg.heads * cfg.head_dim
+        qkv = Linear(3 * inner, use_bias=False, name="qkv")(_layer_norm(cfg, "ln1")(x))
+        q, k, v = (a.reshape(b, t, cfg.heads, cfg.head_dim) for a in jnp.split(qkv, 3, axis=-1))
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(cfg.head_dim)
+        attention = jax.nn.softmax(logits, axis=-1)
+        mixed = jnp.einsum("bhqk,bkhd->bqhd", attention, v).reshape(b, t, inner)
+        x = x + Linear(cfg.dim, name="out")(mixed)
+        h = Linear(cfg.mlp_dim, name="mlp_in")(_layer_norm(cfg, "ln2")(x))
+        h = nn.gelu(h, approximate=not cfg.gelu_exact)
+        x = x + Linear(cfg.dim, name="mlp_out")(h)
+        return x, attention
+
+
+def _run_blocks(cfg: ModelConfig, x):
+    attention = []
+    for i in range(cfg.blocks):
+        x, a = Block(cfg, name=f"block_{i}")(x)
+        attention.append(a)
+    return x, tuple(attention)
+
+
+class GoT(nn.Module):
+    """Goal-guided Transformer: the goal token at index 0 attends over the image patches."""
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, obs, return_attention: bool = False):
+        cfg = self.cfg
+        image, goal = check_observation(obs, cfg)
+        goal_token = Linear(cfg.dim, name="goal_token")(goal)[:, None, :]
+        patches = Linear(cfg.dim, name="patch_embed")(patchify(image, cfg))
+        pos = self.param("pos_embed", nn.initializers.normal(1.0), (cfg.tokens("got"), cfg.dim))
+        x = jnp.concatenate([goal_token, patches], axis=1) + pos
+        x, attention = _run_blocks(cfg, x)
+        latent = _layer_norm(cfg, "ln_out")(x[:, 0])
+        return (latent, attention) if return_attention else latent
+
+
+class ViT(nn.Module):
+    """Goal-conditional ViT baseline: class token (or mean pool) readout, goal concatenated after."""
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, obs, return_attention: bool = False):
+        cfg = self.cfg
+        image, goal = check_observation(obs, cfg)
+        x = Linear(cfg.dim, name="patch_embed")(patchify(image, cfg))
+        if cfg.vit_posemb == "sincos":
+            x = x + jnp.asarray(sincos_posemb(*cfg.grid, cfg.dim))
+        if cfg.vit_pool == "cls":
+            cls = self.param("cls_token", nn.initializers.normal(1.0), (cfg.dim,))
+            x = jnp.concatenate([jnp.broadcast_to(cls, (x.shape[0], 1, cfg.dim)), x], axis=1)
+        if cfg.vit_posemb == "learned":
+            x = x + self.param("pos_embed", nn.initializers.normal(1.0),
+                               (cfg.tokens("vit"), cfg.dim))
+        x, attention = _run_blocks(cfg, x)
+        readout = x[:, 0] if cfg.vit_pool == "cls" else x.mean(axis=1)
+        features = _layer_norm(cfg, "ln_out")(readout)
+        latent = jnp.concatenate([features, Linear(cfg.goal_embed_dim, name="goal_embed")(goal)],
+                                 axis=-1)
+        return (latent, attention) if return_attention else latent
+
+
+class ConvNet(nn.Module):
+    """The reference CNN: conv(k, s) + ReLU per layer, global average pool, goal concatenated."""
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, obs, return_attention: bool = False):
+        cfg = self.cfg
+        if return_attention:
+            raise GTRLError("the convnet encoder has no attention; use encoder 'got' or 'vit'")
+        image, goal = check_observation(obs, cfg)
+        x = image.astype(jnp.float32) / 255.0
+        for i, features in enumerate(cfg.conv_channels):
+            x = nn.relu(Conv(features, cfg.conv_kernel, cfg.conv_stride, name=f"conv_{i}")(x))
+        features = x.mean(axis=(1, 2))
+        return jnp.concatenate([features, Linear(cfg.goal_embed_dim, name="goal_embed")(goal)],
+                               axis=-1)
+
+
+_ENCODERS = {"got": GoT, "vit": ViT, "convnet": ConvNet}
+
+
+def make_encoder(cfg: ModelConfig, kind: str | None = None) -> nn.Module:
+    """The Flax encoder of `kind` (default: cfg.encoder); `.apply({'params': p}, obs)`."""
+    kind = cfg.encoder if kind is None else kind
+    cfg.check_encoder(kind)
+    return _ENCODERS[kind](cfg)

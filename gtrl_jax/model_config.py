@@ -1,0 +1,186 @@
+"""`ModelConfig`: every number of the perception + actor/critic networks, jax-free.
+
+It lives apart from the Flax modules so that `gtrl info --help` (and every other `gtrl`
+command, whose parsers are all built at start-up) can list the model flags without
+importing jax/flax. `gtrl_jax.networks` and `gtrl_jax.encoders` re-export it.
+Defaults are the reference code's actor (see ../shared/REFERENCE.md) with the paper's RGB
+160×120 camera.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from gtrl_jax.configs import check
+
+ENCODERS = ("got", "vit", "convnet")
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def conv_output_size(size: int, layers: int, kernel: int, stride: int) -> int:
+    """Spatial size after `layers` VALID (unpadded) convolutions, as PyTorch's Conv2d."""
+    for _ in range(layers):
+        size = (size - kernel) // stride + 1
+    return size
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    encoder: Literal["got", "vit", "convnet"] = "got"
+    """Actor-side encoder: got (Goal-guided Transformer), vit (class-token ViT + goal
+    concat) or convnet."""
+    image_height: int = 120
+    """Image height H in pixels."""
+    image_width: int = 160
+    """Image width W in pixels."""
+    channels: int = 3
+    """Channels per frame: 3 = RGB, 1 = grey."""
+    frames: int = 4
+    """Frames stacked along the channel axis (newest last): the image has channels*frames channels."""
+    grid: tuple[int, int] = (8, 8)
+    """Patch grid (rows, cols); H and W must be divisible by it (8x8 at 160x120 -> 15x20 px patches)."""
+    dim: int = 32
+    """Transformer token width D."""
+    blocks: int = 2
+    """Transformer blocks (pre-norm MSA + MLP)."""
+    heads: int = 4
+    """Attention heads per block."""
+    head_dim: int = 64
+    """Width of each head's q/k/v (q/k/v width = heads*head_dim, independent of D)."""
+    mlp_dim: int = 2048
+    """Hidden width of each block's MLP."""
+    ln_eps: float = 1e-5
+    """LayerNorm epsilon."""
+    gelu_exact: bool = True
+    """GELU with erf (exact, as PyTorch nn.GELU) instead of the tanh approximation."""
+    vit_pool: Literal["cls", "mean"] = "cls"
+    """ViT readout: cls (learned class token at index 0, where GoT has its goal token) or
+    mean over the patch tokens (the reference code's SimpleViT)."""
+    vit_posemb: Literal["learned", "sincos"] = "learned"
+    """ViT position embedding: learned (as GoT) or fixed 2-D sin-cos over the patches
+    (SimpleViT; a class token then gets none)."""
+    goal_embed_dim: int = 32
+    """ViT/ConvNet: goal -> Linear(2 -> this) concatenated to the image features (reference: 32)."""
+    conv_channels: tuple[int, ...] = (16, 64, 256)
+    """ConvNet output channels per conv layer (ReLU after each, then global average pool)."""
+    conv_kernel: int = 5
+    """ConvNet kernel size (square, unpadded)."""
+    conv_stride: int = 2
+    """ConvNet stride."""
+    goal_dim: int = 2
+    """Goal-state width (d, dphi)."""
+    action_dim: int = 2
+    """Action width (v, omega), tanh-squashed to [-1, 1]."""
+    actor_hidden: tuple[int, ...] = (128, 128)
+    """Actor MLP hidden widths (ReLU) between the latent and the mean/log_std outputs."""
+    critic_hidden: tuple[int, ...] = (128, 32)
+    """Hidden widths (ReLU) of each of the twin Q heads on (latent, action)."""
+    log_std_min: float = -20.0
+    """Lower clip of the actor's log standard deviation."""
+    log_std_max: float = 2.0
+    """Upper clip of the actor's log standard deviation."""
+    critic_layout: Literal["shared", "separate"] = "shared"
+    """shared: the Q heads read the actor encoder's latent (paper text, DrQ); separate: the
+    critic owns an encoder (reference code)."""
+    critic_encoder: Literal["got", "vit", "convnet"] = "convnet"
+    """Encoder kind of the critic in the separate layout (reference code: convnet)."""
+
+    def __post_init__(self):
+        check(self.encoder in ENCODERS, f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
+        check(self.critic_layout in ("shared", "separate"),
+              f"critic_layout must be 'shared' or 'separate', got {self.critic_layout!r}")
+        check(self.critic_encoder in ENCODERS,
+              f"critic_encoder must be one of {ENCODERS}, got {self.critic_encoder!r}")
+        check(self.vit_pool in ("cls", "mean"),
+              f"vit_pool must be 'cls' or 'mean', got {self.vit_pool!r}")
+        check(self.vit_posemb in ("learned", "sincos"),
+              f"vit_posemb must be 'learned' or 'sincos', got {self.vit_posemb!r}")
+        for name in ("image_height", "image_width", "channels", "frames", "dim", "heads",
+                     "head_dim", "mlp_dim", "goal_embed_dim", "conv_kernel", "conv_stride",
+                     "goal_dim", "action_dim"):
+            value = getattr(self, name)
+            check(_is_int(value) and value > 0, f"{name} must be a positive integer, got {value!r}")
+        check(_is_int(self.blocks) and self.blocks >= 1,
+              f"blocks must be an integer >= 1, got {self.blocks!r} (with 0 blocks the latent "
+              f"is the goal/class token alone and ignores the image: the reference DIL bug)")
+        for name in ("grid", "conv_channels", "actor_hidden", "critic_hidden"):
+            value = getattr(self, name)
+            check(isinstance(value, tuple) and len(value) >= 1
+                  and all(_is_int(v) and v > 0 for v in value),
+                  f"{name} must be a non-empty tuple of positive integers, got {value!r}")
+        check(len(self.grid) == 2, f"grid must be (rows, cols), got {self.grid!r}")
+        rows, cols = self.grid
+        check(self.image_height % rows == 0 and self.image_width % cols == 0,
+              f"image {self.image_height}x{self.image_width} (HxW) is not divisible by the patch "
+              f"grid {rows}x{cols} (rows x cols): pick grid rows dividing {self.image_height} and "
+              f"cols dividing {self.image_width}")
+        check(isinstance(self.ln_eps, (int, float)) and self.ln_eps > 0,
+              f"ln_eps must be > 0, got {self.ln_eps!r}")
+        check(self.log_std_min < self.log_std_max,
+              f"log_std_min ({self.log_std_min}) must be below log_std_max ({self.log_std_max})")
+        for kind in self.encoder_kinds:
+            self.check_encoder(kind)
+
+    def check_encoder(self, kind: str) -> None:
+        """Raise GTRLError unless this config can build an encoder of `kind`."""
+        check(kind in ENCODERS, f"unknown encoder {kind!r}; choose one of {ENCODERS}")
+        if kind == "vit" and self.vit_posemb == "sincos":
+            check(self.dim % 4 == 0 and self.dim >= 8,
+                  f"sin-cos position embedding needs dim divisible by 4 and >= 8, got {self.dim}")
+        if kind == "convnet":
+            h, w = self.conv_feature_size
+            check(h >= 1 and w >= 1,
+                  f"ConvNet: {len(self.conv_channels)} convs of kernel {self.conv_kernel}, stride "
+                  f"{self.conv_stride} shrink a {self.image_height}x{self.image_width} image to "
+                  f"nothing; use a larger image, fewer conv_channels or a smaller conv_kernel")
+
+    @property
+    def encoder_kinds(self) -> tuple[str, ...]:
+        """The encoder kinds this config builds (actor's, plus the critic's when separate)."""
+        if self.critic_layout == "separate":
+            return (self.encoder, self.critic_encoder)
+        return (self.encoder,)
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of the stacked image: channels * frames."""
+        return self.channels * self.frames
+
+    @property
+    def patch_size(self) -> tuple[int, int]:
+        """(patch height, patch width) in pixels."""
+        return self.image_height // self.grid[0], self.image_width // self.grid[1]
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    @property
+    def patch_dim(self) -> int:
+        """Length of one flattened patch: ph * pw * channels * frames."""
+        ph, pw = self.patch_size
+        return ph * pw * self.in_channels
+
+    @property
+    def conv_feature_size(self) -> tuple[int, int]:
+        """(h, w) of the last ConvNet feature map before global average pooling."""
+        n = len(self.conv_channels)
+        return (conv_output_size(self.image_height, n, self.conv_kernel, self.conv_stride),
+                conv_output_size(self.image_width, n, self.conv_kernel, self.conv_stride))
+
+    def tokens(self, kind: str) -> int:
+        """Sequence length T of a transformer encoder: goal/class token + patches."""
+        if kind == "vit" and self.vit_pool == "mean":
+            return self.num_patches
+        return 1 + self.num_patches
+
+    def latent_dim(self, kind: str) -> int:
+        """Width of an encoder's output latent (ViT/ConvNet include the goal embedding)."""
+        if kind == "got":
+            return self.dim
+        if kind == "vit":
+            return self.dim + self.goal_embed_dim
+        return self.conv_channels[-1] + self.goal_embed_dim

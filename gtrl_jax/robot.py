@@ -1,0 +1,156 @@
+"""Robot-side helpers around an exported policy: numpy and the standard library only.
+
+- `goal_state(pose, goal_xy, lam)`: the paper's goal state (eqs. 16–18), the numpy twin of the env's.
+- `resize_frame(frame, height, width)`: area/bilinear resize of a camera frame to the policy's size.
+- `FrameStacker`: keeps the K most recent frames, newest in the last channels; the first frame
+  after `reset()` is repeated K times, exactly as the simulator does at episode start.
+- `RobotLoop`: calls user callables at a fixed rate and sends zero velocity when the inputs are
+  stale or anything raises, so a robot never keeps driving on an old command.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import numpy as np
+
+
+def goal_state(pose, goal_xy, lam: float = 15.0) -> np.ndarray:
+    """(d̂, Δφ̂): d̂ = min(‖p − q‖ / λ, 1), Δφ̂ = wrap(atan2(qy − py, qx − px) − ψ) / π ∈ [−1, 1]."""
+    pose = np.asarray(pose, dtype=np.float64)
+    goal_xy = np.asarray(goal_xy, dtype=np.float64)
+    if pose.shape != (3,) or goal_xy.shape != (2,):
+        raise ValueError(f"pose must be (x, y, yaw) and goal_xy (x, y); got shapes "
+                         f"{pose.shape} and {goal_xy.shape}")
+    if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(goal_xy))):
+        raise ValueError(f"pose {pose} or goal {goal_xy} is not finite")
+    if not lam > 0:
+        raise ValueError(f"goal normaliser lam must be > 0, got {lam}")
+    dx, dy = goal_xy - pose[:2]
+    d = min(math.hypot(dx, dy) / lam, 1.0)
+    # Equation 18: one wrap by ±2π (atan2 ∈ [−π, π] and ψ is wrapped first, so one is enough).
+    psi_wrapped = (pose[2] + math.pi) % (2 * math.pi) - math.pi
+    dphi = math.atan2(dy, dx) - psi_wrapped
+    if dphi > math.pi:
+        dphi -= 2 * math.pi
+    elif dphi < -math.pi:
+        dphi += 2 * math.pi
+    return np.array([d, dphi / math.pi], dtype=np.float32)
+
+
+def resize_frame(frame: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Resize an (h, w, 3) uint8 frame to (height, width, 3): box filter when shrinking by an
+    integer factor (a camera's 640×480 → 160×120), bilinear otherwise."""
+    frame = np.asarray(frame)
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+        raise ValueError(f"camera frame must be uint8 (h, w, 3), got {frame.dtype} {frame.shape}")
+    h, w, _ = frame.shape
+    if (h, w) == (height, width):
+        return frame
+    if h % height == 0 and w % width == 0:
+        fy, fx = h // height, w // width
+        pooled = frame.reshape(height, fy, width, fx, 3).mean(axis=(1, 3))
+        return np.clip(np.rint(pooled), 0, 255).astype(np.uint8)
+    # Bilinear with pixel-centre alignment.
+    ys = np.clip((np.arange(height) + 0.5) * h / height - 0.5, 0, h - 1)
+    xs = np.clip((np.arange(width) + 0.5) * w / width - 0.5, 0, w - 1)
+    y0, x0 = np.floor(ys).astype(int), np.floor(xs).astype(int)
+    y1, x1 = np.minimum(y0 + 1, h - 1), np.minimum(x0 + 1, w - 1)
+    wy, wx = (ys - y0)[:, None, None], (xs - x0)[None, :, None]
+    f = frame.astype(np.float32)
+    top = f[y0][:, x0] * (1 - wx) + f[y0][:, x1] * wx
+    bottom = f[y1][:, x0] * (1 - wx) + f[y1][:, x1] * wx
+    return np.clip(np.rint(top * (1 - wy) + bottom * wy), 0, 255).astype(np.uint8)
+
+
+def to_grey(frame: np.ndarray) -> np.ndarray:
+    """ITU-R 601 luma of an (h, w, 3) uint8 frame, as (h, w, 1) uint8."""
+    luma = frame.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    return np.clip(np.rint(luma), 0, 255).astype(np.uint8)[..., None]
+
+
+class FrameStacker:
+    """The K most recent frames as one (H, W, C·K) uint8 array, newest frame last."""
+
+    def __init__(self, height: int, width: int, channels: int = 3, frames: int = 4):
+        if min(height, width, frames) <= 0 or channels not in (1, 3):
+            raise ValueError(f"bad stacker size {height}x{width}, channels={channels} "
+                             f"(1 or 3), frames={frames}")
+        self.height, self.width, self.channels, self.frames = height, width, channels, frames
+        self._stack: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the history: the next frame is repeated K times (as at an episode start)."""
+        self._stack = None
+
+    def push(self, frame: np.ndarray) -> np.ndarray:
+        """Add a raw RGB camera frame (any size) and return the current stack."""
+        frame = resize_frame(frame, self.height, self.width)
+        if self.channels == 1:
+            frame = to_grey(frame)
+        if self._stack is None:
+            self._stack = np.concatenate([frame] * self.frames, axis=-1)
+        else:
+            self._stack = np.concatenate([self._stack[..., self.channels:], frame], axis=-1)
+        return self._stack
+
+    @property
+    def stack(self) -> np.ndarray:
+        if self._stack is None:
+            raise ValueError("FrameStacker is empty: push a frame first")
+        return self._stack
+
+
+class RobotLoop:
+    """Fixed-rate sense → act → command loop that fails safe.
+
+    get_frame() -> (rgb uint8 (h, w, 3), timestamp_s); get_pose() -> ((x, y, yaw), timestamp_s);
+    send_command(v, omega). Timestamps are on `clock`'s time base (default time.monotonic). Inputs
+    older than `stale_after_s` or any exception → `send_command(0, 0)` for that tick.
+    """
+
+    def __init__(self, policy, get_frame: Callable, get_pose: Callable, send_command: Callable,
+                 goal_xy, rate_hz: float = 10.0, stale_after_s: float = 0.5,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep, on_error: Callable | None = None):
+        if not rate_hz > 0 or not stale_after_s > 0:
+            raise ValueError(f"rate_hz ({rate_hz}) and stale_after_s ({stale_after_s}) must be > 0")
+        self.policy, self.get_frame, self.get_pose = policy, get_frame, get_pose
+        self.send_command, self.goal_xy = send_command, np.asarray(goal_xy, np.float64)
+        self.period, self.stale_after_s = 1.0 / rate_hz, stale_after_s
+        self.clock, self.sleep, self.on_error = clock, sleep, on_error
+        meta = policy.meta
+        self.stacker = FrameStacker(meta["image_height"], meta["image_width"],
+                                    meta["channels"], meta["frames"])
+        self.lam = meta["goal_lambda"]
+
+    def tick(self) -> tuple[float, float]:
+        """One decision; returns the (v, ω) that was sent."""
+        try:
+            now = self.clock()
+            frame, t_frame = self.get_frame()
+            pose, t_pose = self.get_pose()
+            if now - t_frame > self.stale_after_s or now - t_pose > self.stale_after_s:
+                raise TimeoutError(f"stale input: frame {now - t_frame:.3f}s, "
+                                   f"pose {now - t_pose:.3f}s old")
+            stack = self.stacker.push(frame)
+            v, omega = self.policy.act(stack, goal_state(pose, self.goal_xy, self.lam))
+        except Exception as e:  # noqa: BLE001 — any failure must stop the robot
+            v, omega = 0.0, 0.0
+            if self.on_error is not None:
+                self.on_error(e)
+        self.send_command(v, omega)
+        return v, omega
+
+    def run(self, max_ticks: int | None = None) -> None:
+        """Tick at the fixed rate until max_ticks (None = forever); zero velocity on exit."""
+        n = 0
+        try:
+            while max_ticks is None or n < max_ticks:
+                start = self.clock()
+                self.tick()
+                n += 1
+                self.sleep(max(0.0, self.period - (self.clock() - start)))
+        finally:
+            self.send_command(0.0, 0.0)

@@ -1,0 +1,103 @@
+"""`gtrl train` / `gtrl eval` command lines: presets, overrides, bad input -> one error line."""
+import subprocess
+import sys
+
+import pytest
+
+from train import cli
+from train import config as tc
+
+
+def _gtrl(*args):
+    return subprocess.run([sys.executable, "-m", "train.cli", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_bad_preset_is_one_line_exit_2_without_traceback(tmp_path):
+    proc = _gtrl("train", "--preset", "nope", "--out", str(tmp_path / "r"))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr
+    assert lines[0].startswith("gtrl train: error: unknown preset 'nope'")
+    assert "smoke" in lines[0]
+
+
+def test_unknown_flag_is_an_argparse_error(tmp_path):
+    proc = _gtrl("train", "--preset", "smoke", "--out", str(tmp_path), "--env.no-such-field", "1")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "unrecognized arguments: --env.no-such-field" in proc.stderr
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--batch-size", "0"], "batch_size must be an integer >= 1"),
+    (["--gamma", "1.5"], "gamma must be in [0, 1)"),
+    (["--chunk-steps", "101"], "must be a multiple of num_envs"),
+    (["--env.image-width", "18"], "not divisible by the patch grid"),
+    (["--model.image-width", "32"], "conflicts with the env's image_width=16"),
+    (["--env.channels", "2"], "channels must be 1 (grey) or 3 (RGB)"),
+    (["--model.critic-layout", "both"], "invalid choice"),
+    (["--init", "/no/such/file.npz"], "does not exist"),
+    (["--stop-after", "0"], "--stop-after must be >= 1"),
+])
+def test_bad_overrides_give_clear_errors(flags, message, tmp_path, capsys):
+    try:
+        code = cli.main(["train", "--preset", "smoke", "--out", str(tmp_path / "r"), *flags])
+    except SystemExit as e:                   # argparse's own errors (choices)
+        code = e.code
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "Traceback" not in err
+
+
+def test_bad_paths(tmp_path, capsys):
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    cases = [
+        (["train", "--preset", "smoke", "--out", str(tmp_path / "full")], "already exists"),
+        (["train", "--out", str(tmp_path / "missing"), "--resume"], "has no config.json"),
+        (["eval", "--run", str(tmp_path / "missing")], "is not a folder"),
+        (["eval", "--run", str(tmp_path / "full")], "no checkpoints/ folder"),
+        (["eval", "--checkpoint", str(tmp_path / "full")], "not a checkpoint folder"),
+    ]
+    for argv, message in cases:
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, (argv, err)
+
+
+def test_overrides_layer_over_presets():
+    from envs.env_config import EnvConfig
+    from gtrl_jax import configs
+    from gtrl_jax.model_config import ModelConfig
+    parser = cli.build_parser()
+    ns = parser.parse_args(["train", "--preset", "smoke", "--out", "x", "--seeds", "3",
+                            "--env.image-width", "32", "--env.image-height", "24",
+                            "--model.blocks", "2", "--no-progress"])
+    train_kw = configs.overrides(ns, tc.TrainConfig)
+    env_kw = configs.overrides(ns, EnvConfig, prefix="env.")
+    model_kw = configs.overrides(ns, ModelConfig, prefix="model.")
+    cfg = tc.build(tc.preset(ns.preset), train_kw, env_kw, model_kw)
+    assert cfg.seeds == 3 and cfg.progress is False and cfg.model.blocks == 2
+    assert (cfg.env.image_width, cfg.model.image_width, cfg.model.image_height) == (32, 32, 24)
+    assert cfg.batch_size == tc.preset("smoke").batch_size        # untouched fields stay
+    # JSON round trip of the resolved config (the run folder's config.json)
+    assert tc.from_dict(cfg.to_dict()) == cfg
+
+
+def test_presets_are_valid_and_paper_matches_reference():
+    assert set(tc.PRESETS) == {"paper", "fast", "smoke", "demo"}
+    p = tc.preset("paper")
+    assert (p.num_envs, p.batch_size, p.buffer_size, p.actor_lr, p.critic_lr, p.alpha_lr,
+            p.gamma, p.tau, p.updates_per_step, p.total_steps, p.init_alpha) == \
+           (1, 32, 20_000, 1e-3, 1e-3, 1e-4, 0.999, 0.005, 1, 100_000, 1.0)
+    assert p.resolved_target_entropy == -2.0 and p.env.max_steps == 200
+    assert (p.model.image_width, p.model.image_height, p.model.encoder) == (160, 120, "got")
+    for name, cfg in tc.PRESETS.items():
+        assert tc.from_dict(cfg.to_dict()) == cfg, name
+
+
+def test_help_lists_nested_flags():
+    text = cli.build_parser()._subparsers._group_actions[0].choices["train"].format_help()
+    for flag in ("--preset", "--seeds", "--resume", "--init", "--env.image-width",
+                 "--model.blocks", "--model.critic-layout", "--updates-per-step"):
+        assert flag in text

@@ -1,0 +1,132 @@
+"""Export + numpy runtime: parity with the JAX actor, format checks, no jax import."""
+import json
+import math
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from gtrl_jax import inference
+from gtrl_jax.errors import GTRLError
+from gtrl_jax.export import JaxPolicy, export_policy
+from gtrl_jax.model_config import ModelConfig
+from gtrl_jax.networks import make_networks
+
+TINY = dict(image_height=12, image_width=16, channels=3, frames=2, grid=(3, 4), dim=8,
+            blocks=2, heads=2, head_dim=4, mlp_dim=16, actor_hidden=(16, 16),
+            critic_hidden=(8,), goal_embed_dim=4, conv_channels=(4, 6), conv_kernel=3)
+VARIANTS = {
+    "got": dict(encoder="got"),
+    "got_tanh_gelu_1block": dict(encoder="got", blocks=1, gelu_exact=False),
+    "vit_cls": dict(encoder="vit"),
+    "vit_mean_sincos": dict(encoder="vit", vit_pool="mean", vit_posemb="sincos"),
+    "convnet": dict(encoder="convnet"),
+}
+ACTION = dict(v_max=1.0, omega_max=math.pi / 2, goal_lambda=15.0)
+
+
+def random_obs(cfg, rng):
+    image = rng.integers(0, 256, (cfg.image_height, cfg.image_width, cfg.in_channels), np.uint8)
+    goal = np.array([rng.uniform(0, 1), rng.uniform(-1, 1)], np.float32)
+    return image, goal
+
+
+@pytest.fixture(scope="module", params=sorted(VARIANTS))
+def exported(request, tmp_path_factory):
+    cfg = ModelConfig(**{**TINY, **VARIANTS[request.param]})
+    params = make_networks(cfg).init(jax.random.PRNGKey(3))
+    path = tmp_path_factory.mktemp("export") / f"{request.param}.npz"
+    export_policy(params, cfg, path, source="test", **ACTION)
+    return cfg, params, path
+
+
+def test_numpy_runtime_matches_jax_actor(exported):
+    cfg, params, path = exported
+    policy = inference.load(path)
+    twin = JaxPolicy(params, cfg, v_max=1.0, omega_max=math.pi / 2)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(8):
+        image, goal = random_obs(cfg, rng)
+        a_np, a_jax = policy.act_normalized(image, goal), twin.act_normalized(image, goal)
+        assert a_np.shape == (2,) and a_np.dtype == np.float32
+        worst = max(worst, float(np.max(np.abs(a_np - a_jax))))
+        np.testing.assert_allclose(policy.act(image, goal), twin.act(image, goal), atol=1e-5)
+    assert worst < 1e-5, worst
+
+
+def test_meta_round_trip(exported):
+    cfg, _, path = exported
+    meta = inference.load(path).meta
+    assert meta["format_version"] == inference.FORMAT_VERSION
+    assert meta["model"]["encoder"] == cfg.encoder and meta["frames"] == cfg.frames
+    assert meta["goal_lambda"] == 15.0 and meta["source"] == "test"
+
+
+def test_erf_matches_math_erf():
+    x = np.linspace(-6, 6, 20001, dtype=np.float32)
+    ref = np.array([math.erf(float(v)) for v in x])
+    assert np.max(np.abs(inference.erf(x) - ref)) < 1e-6  # a few float32 ulps
+
+
+def test_bad_inputs_are_value_errors(exported, tmp_path):
+    cfg, params, path = exported
+    policy = inference.load(path)
+    image, goal = random_obs(cfg, np.random.default_rng(1))
+    for bad_image, bad_goal in [(image.astype(np.float32), goal), (image[:-1], goal),
+                                (image, np.array([np.nan, 0.0])), (image, goal[:1])]:
+        with pytest.raises(ValueError):
+            policy.act(bad_image, bad_goal)
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a gtrl policy"):
+        inference.load(junk)
+    with pytest.raises(ValueError, match="does not exist"):
+        inference.load(tmp_path / "missing.npz")
+    plain = tmp_path / "plain.npz"
+    np.savez(plain, w=np.zeros(3))
+    with pytest.raises(ValueError, match="__meta__"):
+        inference.load(plain)
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(arrays["__meta__"].tobytes())
+    meta["format_version"] = 999
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    other = tmp_path / "v999.npz"
+    np.savez(other, **arrays)
+    with pytest.raises(ValueError, match="format version 999"):
+        inference.load(other)
+
+
+def test_export_refuses_bad_params_and_is_atomic(exported, tmp_path):
+    cfg, params, path = exported
+    with pytest.raises(GTRLError):
+        export_policy({"actor": params["actor"]}, cfg, tmp_path / "x.npz", **ACTION)
+    nan_params = jax.tree_util.tree_map(lambda a: a * np.nan, params)
+    target = tmp_path / "good.npz"
+    export_policy(params, cfg, target, **ACTION)
+    before = target.read_bytes()
+    with pytest.raises(GTRLError, match="non-finite"):
+        export_policy(nan_params, cfg, target, **ACTION)
+    assert target.read_bytes() == before  # a failed export never overwrites a good one
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".tmp")] == []
+    with pytest.raises(GTRLError, match="does not exist"):
+        export_policy(params, cfg, tmp_path / "no" / "dir.npz", **ACTION)
+
+
+def test_runtime_imports_without_jax(exported):
+    _, _, path = exported
+    code = ("import sys, numpy as np\n"
+            "from gtrl_jax.inference import load\n"
+            "from gtrl_jax.robot import FrameStacker, RobotLoop, goal_state\n"
+            f"p = load({str(path)!r})\n"
+            "m = p.meta\n"
+            "img = np.zeros((m['image_height'], m['image_width'], m['channels'] * m['frames']), np.uint8)\n"
+            "p.act(img, np.zeros(2, np.float32))\n"
+            "bad = [n for n in ('jax', 'flax', 'mujoco', 'optax', 'orbax') if n in sys.modules]\n"
+            "assert not bad, bad\n")
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)

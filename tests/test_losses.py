@@ -1,0 +1,165 @@
+"""SAC loss arithmetic on hand-made batches with tiny hand-written networks."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gtrl_jax import distributions, losses, sac
+from gtrl_jax.replay import Batch
+
+
+class TinyNets:
+    """Linear stand-ins with the Networks interface: latent = goal @ W (image ignored)."""
+
+    @staticmethod
+    def encode(params, obs):
+        return obs["goal"] @ params["encoder"]["w"]
+
+    @staticmethod
+    def actor(params, latent):
+        p = params["actor"]
+        return latent @ p["wm"], jnp.broadcast_to(p["log_std"], latent.shape[:-1] + (2,))
+
+    @staticmethod
+    def critic(params, obs, action, latent=None):
+        if latent is None:                      # separate layout: the critic's own encoder
+            latent = obs["goal"] @ params["critic_encoder"]["w"]
+        c = params["critic"]
+        x = jnp.concatenate([latent, action], -1)
+        return x @ c["v1"] + c["b1"], x @ c["v2"] + c["b2"]
+
+
+def tiny_params(key):
+    k = jax.random.split(key, 6)
+    return {"encoder": {"w": jax.random.normal(k[0], (2, 2))},
+            "critic_encoder": {"w": jax.random.normal(k[1], (2, 2))},
+            "actor": {"wm": jax.random.normal(k[2], (2, 2)), "log_std": jnp.array([-0.5, -1.0])},
+            "critic": {"v1": jax.random.normal(k[3], (4,)), "b1": jnp.array(0.3),
+                       "v2": jax.random.normal(k[4], (4,)), "b2": jnp.array(-0.2)}}
+
+
+def hand_batch():
+    obs = {"image": jnp.zeros((3, 2, 2, 4), jnp.uint8),
+           "goal": jnp.array([[0.1, 0.5], [0.9, -0.3], [0.4, 0.4]])}
+    nxt = {"image": jnp.zeros((3, 2, 2, 4), jnp.uint8),
+           "goal": jnp.array([[0.2, 0.4], [0.7, -0.1], [-0.5, 0.2]])}
+    # transition 0: ordinary step, 1: collision (terminal), 2: time-out (truncated, not terminal)
+    return Batch(obs=obs, action=jnp.array([[0.5, -0.2], [-0.9, 0.1], [0.0, 0.7]]),
+                 reward=jnp.array([1.0, -100.0, 0.5]), terminal=jnp.array([0.0, 1.0, 0.0]),
+                 next_obs=nxt)
+
+
+def test_td_target_hand_values():
+    y = losses.td_target(jnp.array([1.0, 2.0, 3.0]), jnp.array([0.0, 1.0, 0.0]),
+                         jnp.array([5.0, 5.0, 5.0]), jnp.array([4.0, 6.0, 3.0]),
+                         jnp.array([0.5, 0.5, -1.0]), 0.2, 0.9)
+    np.testing.assert_allclose(y, [1 + 0.9 * (4 - 0.1), 2.0, 3 + 0.9 * (3 + 0.2)], rtol=1e-6)
+
+
+def test_twin_mse_policy_objective_hand_values():
+    assert float(losses.twin_mse(jnp.array([1.0, 2.0]), jnp.array([2.0, 2.0]),
+                                 jnp.array([1.0, 1.0]))) == pytest.approx(1.5)
+    # mean(0.5 * [1, -2] - min([3, 0], [1, 4])) = mean([0.5 - 1, -1 - 0]) = -0.75
+    assert float(losses.policy_objective(jnp.array([1.0, -2.0]), jnp.array([3.0, 0.0]),
+                                         jnp.array([1.0, 4.0]), 0.5)) == pytest.approx(-0.75)
+
+
+def test_temperature_loss_value_and_direction():
+    logp = jnp.array([3.0, 1.0])               # entropy -2 on average, target -2 ... shift it
+    loss = losses.temperature_loss(jnp.array(0.7), logp, -2.0)
+    assert float(loss) == pytest.approx(-0.7 * ((3 - 2) + (1 - 2)) / 2)
+    # Entropy below the target (log pi > -H_target = 2) -> d loss / d log_alpha < 0 -> alpha grows.
+    g = jax.grad(losses.temperature_loss)(jnp.array(0.0), jnp.array([3.0, 3.0]), -2.0)
+    assert float(g) == pytest.approx(-1.0)
+    g = jax.grad(losses.temperature_loss)(jnp.array(0.0), jnp.array([0.0, 1.0]), -2.0)
+    assert float(g) == pytest.approx(1.5)      # entropy above target -> alpha shrinks
+    # No gradient flows into log pi through the temperature loss.
+    assert float(jax.grad(lambda l: losses.temperature_loss(0.3, l, -2.0).sum())(logp).sum()) == 0
+
+
+def test_polyak_hand_values():
+    target = {"a": jnp.array([1.0, 2.0]), "b": {"c": jnp.array(10.0)}}
+    online = {"a": jnp.array([3.0, 2.0]), "b": {"c": jnp.array(0.0)}}
+    out = losses.polyak(target, online, 0.1)
+    np.testing.assert_allclose(out["a"], [1.2, 2.0], rtol=1e-6)
+    np.testing.assert_allclose(out["b"]["c"], 9.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("layout", ["shared", "separate"])
+def test_critic_loss_masks_terminals_and_bootstraps_timeouts(layout):
+    nets, params, batch = TinyNets(), tiny_params(jax.random.PRNGKey(0)), hand_batch()
+    target_params = jax.tree_util.tree_map(lambda x: x + 0.25,
+                                           {k: params[k] for k in losses.critic_keys(layout)})
+    key, alpha, gamma = jax.random.PRNGKey(7), 0.3, 0.99
+    ckeys = losses.critic_keys(layout)
+    loss, aux = losses.critic_loss({k: params[k] for k in ckeys}, params, target_params, alpha,
+                                   batch, key, nets, gamma, layout)
+    # Independent numpy recomputation: a' from the current actor with the same key.
+    p = jax.tree_util.tree_map(np.asarray, params)
+    tp = {**p, **jax.tree_util.tree_map(np.asarray, target_params)}
+    g_next = np.asarray(batch.next_obs["goal"])
+    mean = (g_next @ p["encoder"]["w"]) @ p["actor"]["wm"]
+    a_next, logp_next = distributions.sample(key, jnp.asarray(mean),
+                                             jnp.broadcast_to(params["actor"]["log_std"], (3, 2)))
+    enc = "encoder" if layout == "shared" else "critic_encoder"
+    x = np.concatenate([g_next @ tp[enc]["w"], np.asarray(a_next)], -1)
+    soft = np.minimum(x @ tp["critic"]["v1"] + tp["critic"]["b1"],
+                      x @ tp["critic"]["v2"] + tp["critic"]["b2"]) - alpha * np.asarray(logp_next)
+    r = np.asarray(batch.reward)
+    expected_y = np.array([r[0] + gamma * soft[0], r[1], r[2] + gamma * soft[2]])
+    np.testing.assert_allclose(aux["target"], expected_y, rtol=1e-5)
+    assert float(aux["target"][1]) == -100.0           # collision: exactly the reward
+    xo = np.concatenate([np.asarray(batch.obs["goal"]) @ p[enc]["w"], np.asarray(batch.action)], -1)
+    q1 = xo @ p["critic"]["v1"] + p["critic"]["b1"]
+    q2 = xo @ p["critic"]["v2"] + p["critic"]["b2"]
+    expected = np.mean((q1 - expected_y) ** 2) + np.mean((q2 - expected_y) ** 2)
+    np.testing.assert_allclose(loss, expected, rtol=1e-5)
+
+
+def test_gradient_routing_per_layout():
+    nets, params, batch = TinyNets(), tiny_params(jax.random.PRNGKey(1)), hand_batch()
+    key = jax.random.PRNGKey(3)
+    # shared: the actor loss must not reach the encoder; the critic loss must.
+    g = jax.grad(lambda sub: losses.actor_loss(sub, params, 0.2, batch.obs, key, nets,
+                                               "shared")[0])({"encoder": params["encoder"],
+                                                              "actor": params["actor"]})
+    assert float(jnp.abs(g["encoder"]["w"]).sum()) == 0.0
+    assert float(jnp.abs(g["actor"]["wm"]).sum()) > 0.0
+    g = jax.grad(lambda sub: losses.critic_loss(sub, params, params, 0.2, batch, key, nets,
+                                                0.99, "shared")[0])(
+        {k: params[k] for k in losses.critic_keys("shared")})
+    assert float(jnp.abs(g["encoder"]["w"]).sum()) > 0.0
+    # separate: the actor loss trains the actor's encoder.
+    g = jax.grad(lambda sub: losses.actor_loss(sub, params, 0.2, batch.obs, key, nets,
+                                               "separate")[0])(
+        {k: params[k] for k in losses.actor_keys("separate")})
+    assert float(jnp.abs(g["encoder"]["w"]).sum()) > 0.0
+    assert losses.actor_keys("separate") == ("encoder", "actor")
+    assert losses.critic_keys("separate") == ("critic", "critic_encoder")
+
+
+@pytest.mark.parametrize("layout", ["shared", "separate"])
+def test_sac_update_moves_targets_by_tau_and_is_deterministic(layout):
+    nets, params, batch = TinyNets(), tiny_params(jax.random.PRNGKey(2)), hand_batch()
+    h = sac.SACHyper(tau=0.1, layout=layout, target_entropy=-2.0)
+    state = sac.init_state(params, h)
+    step = jax.jit(lambda s, b, k: sac.update(s, b, k, nets, h))
+    new, metrics = step(state, batch, jax.random.PRNGKey(5))
+    again, _ = step(state, batch, jax.random.PRNGKey(5))
+    jax.tree_util.tree_map(np.testing.assert_array_equal, new, again)
+    for k in losses.critic_keys(layout):
+        expected = jax.tree_util.tree_map(lambda t, o: 0.9 * t + 0.1 * o,
+                                          state.target_params[k], new.params[k])
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6),
+                               new.target_params[k], expected)
+        # online critic params did move (Adam's first step moves every leaf with a gradient)
+        assert any(float(jnp.abs(a - b).max()) > 0 for a, b in zip(
+            jax.tree_util.tree_leaves(new.params[k]), jax.tree_util.tree_leaves(params[k])))
+    assert int(new.updates) == 1
+    assert set(metrics) >= {"critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy"}
+    # alpha steps against the sign of mean(log pi + target_entropy): Adam's first step is -lr*sign.
+    logp_sign = np.sign(-float(metrics["entropy"]) + h.target_entropy)
+    np.testing.assert_allclose(float(new.log_alpha - state.log_alpha), h.alpha_lr * logp_sign,
+                               rtol=1e-3)
+    if layout == "shared":
+        assert "critic_encoder" not in new.target_params

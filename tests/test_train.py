@@ -1,0 +1,312 @@
+"""End-to-end training on CPU with the `smoke` preset: run folder, seeds, resume, no retrace,
+time-out bootstrapping, NaN stop, checkpoints, --init, and the sharded path on 2 fake devices.
+
+Every run here uses the same compiled program (train.loop.get_program caches it per config),
+so the suite compiles the smoke chunk once in this process (plus once in the sharded
+subprocess).
+"""
+import csv
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gtrl_jax.errors import GTRLError
+from train import checkpoint, loop
+from train import config as tc
+from train import logging as runlog
+from train.commands.train import train
+
+SMOKE = tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False})
+TIMING = {"steps_per_s", "updates_per_s", "wall_s"}
+
+# Runs on 2 fake CPU devices (in a subprocess, concurrently with the in-process tests): a
+# 1-seed run with seed 1, which make_mesh shards over the env axis (its 2 envs and their replay
+# streams on the 2 devices; replay sampling then crosses devices), and the seed-sharded
+# layout of a 2-seed state (one agent per device).
+SHARDED = r"""
+import json, pathlib, sys
+import jax
+assert len(jax.devices()) == 2, jax.devices()
+from train import config as tc, loop
+from train.commands.train import train
+out = pathlib.Path(sys.argv[1])
+cfg = tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False})
+single = tc.build(cfg, {"seeds": 1, "seed": 1})
+env_mesh = loop.make_mesh(1, single.num_envs)
+assert dict(env_mesh.shape) == {"seed": 1, "env": 2}
+train(single, out / "seed1", preset="smoke")
+b = loop.get_program(single, env_mesh).init()
+seed_mesh = loop.make_mesh(cfg.seeds, cfg.num_envs)
+assert dict(seed_mesh.shape) == {"seed": 2, "env": 1}
+a = loop.get_program(cfg, seed_mesh).init()
+print(json.dumps({
+    "seed1": list(b.replay.frames.sharding.spec),
+    "seed1_frames_per_device": sorted({tuple(s.data.shape) for s in b.replay.frames.addressable_shards}),
+    "two_seeds": list(a.replay.frames.sharding.spec),
+    "two_seeds_params_per_device": sorted({s.data.shape[0] for s in
+                                           a.agent.params["actor"]["mean"]["kernel"].addressable_shards})}))
+"""
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _same_metrics(a, b):
+    ra, rb = _rows(a), _rows(b)
+    assert len(ra) == len(rb)
+    for x, y in zip(ra, rb):
+        assert {k: v for k, v in x.items() if k not in TIMING} == \
+               {k: v for k, v in y.items() if k not in TIMING}
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    # The sharded run compiles in a subprocess on the other core while this one compiles.
+    sharded_out = tmp_path_factory.mktemp("sharded") / "run"
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.Popen([sys.executable, "-c", SHARDED, str(sharded_out)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=pathlib.Path(__file__).parents[1])
+    out = tmp_path_factory.mktemp("smoke")
+    traces = loop.TRACES["chunk"]
+    summary = train(SMOKE, out, preset="smoke")
+    yield {"dir": out, "summary": summary, "traces": loop.TRACES["chunk"] - traces,
+           "sharded": (proc, sharded_out)}
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
+def test_run_folder_contents(smoke_run):
+    out = smoke_run["dir"]
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["seeds"] == 2 and cfg["model"]["image_width"] == 16 and cfg["_preset"] == "smoke"
+    rows = _rows(out / "metrics.csv")
+    assert [int(r["chunk"]) for r in rows] == list(range(SMOKE.num_chunks))
+    assert [int(r["env_steps"]) for r in rows] == [100, 200]
+    for r in rows:
+        assert int(r["episodes"]) > 0
+        for k in ("critic_loss", "actor_loss", "alpha", "q"):
+            assert np.isfinite(float(r[k]))
+        rates = float(r["success_rate"]) + float(r["collision_rate"]) + float(r["timeout_rate"])
+        assert rates == pytest.approx(1.0)
+    assert (out / "learning_curve.png").stat().st_size > 1000
+    assert any(p.name.startswith("events.out.tfevents") for p in (out / "tb").iterdir())
+    # keep_checkpoints = 2 of the smoke preset, checkpoint every chunk
+    assert checkpoint.Checkpoints(out, read_only=True).steps() == [0, 1]
+
+
+def test_seeds_differ_and_are_independent(smoke_run, tmp_path):
+    per_seed = _rows(smoke_run["dir"] / "metrics_per_seed.csv")
+    s0 = [r for r in per_seed if r["seed"] == "0"]
+    s1 = [r for r in per_seed if r["seed"] == "1"]
+    assert [r["critic_loss"] for r in s0] != [r["critic_loss"] for r in s1]
+    # Agent 1 of a run with seed 0 == agent 0 of a run with seed 1: agents do not interact
+    # and agent i's key is PRNGKey(seed + i).
+    shifted = tc.build(SMOKE, {"seed": 1})
+    train(shifted, tmp_path / "shifted", preset="smoke")
+    t0 = [r for r in _rows(tmp_path / "shifted" / "metrics_per_seed.csv") if r["seed"] == "0"]
+    for a, b in zip(s1, t0):
+        for k in ("episodes", "return", "critic_loss", "actor_loss", "alpha", "q"):
+            assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-4, abs=1e-4), k
+
+
+def test_no_retrace_after_first_chunk(smoke_run, tmp_path):
+    assert smoke_run["traces"] <= 1           # 0 if an earlier test module compiled it
+    before = loop.TRACES["chunk"]
+    # A longer run and a resumed run of the same program trace nothing new.
+    train(tc.build(SMOKE, {"total_steps": 300}), tmp_path / "longer", preset="smoke")
+    assert loop.TRACES["chunk"] == before
+
+
+def test_resume_equals_uninterrupted(smoke_run, tmp_path):
+    out = tmp_path / "interrupted"
+    train(SMOKE, out, stop_after=1, preset="smoke")
+    assert len(_rows(out / "metrics.csv")) == 1
+    # A row of a chunk after the newest checkpoint (as a kill would leave) is redone on resume.
+    with open(out / "metrics.csv", "a") as f:
+        f.write("1" + ",9" * 18 + "\n")
+    train(SMOKE, out, resume=True, preset="smoke")
+    _same_metrics(out / "metrics.csv", smoke_run["dir"] / "metrics.csv")
+    _same_metrics(out / "metrics_per_seed.csv", smoke_run["dir"] / "metrics_per_seed.csv")
+    prog = loop.get_program(SMOKE)
+    a, _ = checkpoint.Checkpoints(out, read_only=True).restore(prog.abstract_state())
+    b, _ = checkpoint.Checkpoints(smoke_run["dir"], read_only=True).restore(prog.abstract_state())
+    jax.tree_util.tree_map(np.testing.assert_array_equal, a, b)
+
+
+def test_timeouts_bootstrap_terminals_do_not(smoke_run):
+    """In the replay of a finished run: time-outs (step == max_steps) are never terminal,
+    goal/collision transitions (|reward| >= 100 - small shaping terms) always are."""
+    prog = loop.get_program(SMOKE)
+    state, _ = checkpoint.Checkpoints(smoke_run["dir"], read_only=True).restore(prog.abstract_state())
+    r = state.replay
+    step, term, rew = np.asarray(r.step), np.asarray(r.terminal), np.asarray(r.reward)
+    mask = step >= 1                          # slots that end a transition
+    timeouts = mask & (step == SMOKE.env.max_steps) & (np.abs(rew) < 50)
+    assert timeouts.any() and not term[timeouts].any()
+    big = mask & (np.abs(rew) > 50)
+    assert big.any() and term[big].all()
+    assert not term[mask & (np.abs(rew) < 50)].any()
+
+
+class _JittedPieces:
+    """The env with its heavy pieces (physics, sampler, renderer) jitted once each, so that
+    AutoReset, our step and the plain step share three small compilations instead of
+    compiling all three whole steps."""
+
+    def __init__(self, env):
+        self._env = env
+        self.config = env.config
+        self.transition = jax.jit(env.transition)
+        self.sampler = types.SimpleNamespace(sample=jax.jit(env.sampler.sample))
+        self.observe = jax.jit(env.observe)
+
+    def __getattr__(self, name):                 # data_at, pack: cheap, run eagerly
+        return getattr(self._env, name)
+
+    @property
+    def unwrapped(self):
+        return self
+
+
+def test_autoreset_step_matches_env_wrapper_and_final_obs_is_true_next_obs():
+    from envs.nav_env import NavEnv
+    from envs.wrappers import AutoReset
+    env = _JittedPieces(loop.get_program(SMOKE).env)
+    state = NavEnv.reset(env, jax.random.PRNGKey(3))
+    state = state.replace(info={**state.info, "steps": jnp.int32(SMOKE.env.max_steps - 1)})
+    action = jnp.array([-1.0, 0.3])          # v = 0: no goal, no collision -> a time-out
+    ours, tr, final = loop.autoreset_step(env, state, action)
+    assert float(tr.truncation) == 1.0 and float(tr.done) == 1.0
+    jax.tree_util.tree_map(np.testing.assert_array_equal, ours, AutoReset(env).step(state, action))
+    plain = NavEnv.step(env, state, action)      # no reset: the true next observation
+    jax.tree_util.tree_map(np.testing.assert_array_equal, loop.final_observation(env, final),
+                           plain.obs)
+    assert not np.array_equal(np.asarray(ours.obs["image"]), np.asarray(plain.obs["image"]))
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    prog = loop.get_program(SMOKE)
+    real = loop.Program.run_chunk
+    calls = {"n": 0}
+
+    def poisoned(self, ts):
+        ts, m = real(self, ts)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            m = {**m, "critic_loss": np.array([1.0, np.nan])}
+        return ts, m
+
+    monkeypatch.setattr(loop.Program, "run_chunk", poisoned)
+    with pytest.raises(runlog.TrainingDiverged, match="critic_loss became nan in chunk 1"):
+        train(SMOKE, tmp_path / "nan", program=prog, preset="smoke")
+    assert checkpoint.Checkpoints(tmp_path / "nan", read_only=True).steps() == [0]
+    assert len(_rows(tmp_path / "nan" / "metrics.csv")) == 1
+
+
+def test_corrupt_mismatched_and_partial_checkpoints(smoke_run, tmp_path):
+    run = tmp_path / "copy"
+    shutil.copytree(smoke_run["dir"], run)
+    prog = loop.get_program(SMOKE)
+    # A half-written save (orbax temp folder) is invisible: the newest finished one loads.
+    (run / "checkpoints" / "7.orbax-checkpoint-tmp-123").mkdir()
+    ck = checkpoint.Checkpoints(run, read_only=True)
+    assert ck.latest() == 1
+    # Another config's state layout -> one clear error.
+    other = loop.get_program(tc.build(SMOKE, {"buffer_size": 128}))
+    with pytest.raises(GTRLError, match="different training state"):
+        ck.restore(other.abstract_state())
+    # Corrupt array data -> one clear error.
+    for f in (run / "checkpoints" / "1" / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "ocdbt" not in f.name and f.suffix != ".json":
+            f.write_bytes(b"garbage")
+    with pytest.raises(GTRLError, match="corrupt|unreadable"):
+        checkpoint.Checkpoints(run, read_only=True).restore(prog.abstract_state())
+    # Resuming a finished-with-another-config folder through the CLI checks the config too.
+    meta = checkpoint.Checkpoints(smoke_run["dir"], read_only=True).read_meta()
+    assert checkpoint.config_mismatch(meta["config"], tc.build(SMOKE, {"gamma": 0.9}).to_dict())
+
+
+def test_init_from_pretrained_export(smoke_run, tmp_path):
+    from gtrl_jax.export import export_policy
+    prog = loop.get_program(SMOKE)
+    params, _ = checkpoint.Checkpoints(smoke_run["dir"], read_only=True).restore_params()
+    agent1 = jax.tree_util.tree_map(lambda x: np.asarray(x[1]), params)
+    path = tmp_path / "pre.npz"
+    export_policy(agent1, SMOKE.model, path, v_max=1.0, omega_max=1.5, goal_lambda=15.0)
+    template = jax.eval_shape(prog.nets.init, jax.random.PRNGKey(0))
+    loaded = checkpoint.load_pretrained(path, SMOKE.model, template)
+    state = prog.init(loaded)
+    for part in ("encoder", "actor"):
+        for seed in range(2):
+            jax.tree_util.tree_map(lambda a, b: np.testing.assert_array_equal(a[seed], b),
+                                   state.agent.params[part], agent1[part])
+    # the target encoder (shared layout) starts from the pre-trained encoder too
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_array_equal(a[0], b),
+                           state.agent.target_params["encoder"], agent1["encoder"])
+    # the critic is still each seed's own random init
+    c = state.agent.params["critic"]["q1"]["out"]["kernel"]
+    assert not np.array_equal(np.asarray(c[0]), np.asarray(c[1]))
+    with pytest.raises(GTRLError, match="another model config"):
+        checkpoint.load_pretrained(path, tc.build(SMOKE, model={"dim": 16}).model, template)
+    with pytest.raises(GTRLError, match="does not exist"):
+        checkpoint.load_pretrained(tmp_path / "nope.npz", SMOKE.model, template)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(GTRLError, match="not a gtrl policy export"):
+        checkpoint.load_pretrained(tmp_path / "bad.npz", SMOKE.model, template)
+
+
+
+
+def _sharded_result(smoke_run):
+    proc, out = smoke_run["sharded"]
+    if "result" not in smoke_run:
+        stdout, stderr = proc.communicate(timeout=600)
+        assert proc.returncode == 0, stderr[-3000:]
+        smoke_run["result"] = json.loads(stdout.strip().splitlines()[-1])
+    return smoke_run["result"], out
+
+
+def _close(a, b, seeds_a, seeds_b):
+    ra = [r for r in _rows(a) if r["seed"] in seeds_a]
+    rb = [r for r in _rows(b) if r["seed"] in seeds_b]
+    assert len(ra) == len(rb) > 0
+    for x, y in zip(ra, rb):
+        assert x["episodes"] == y["episodes"]
+        # vmap over 1 vs 2 seeds and SPMD partitioning may change float rounding (~1e-7)
+        for k in ("return", "critic_loss", "actor_loss", "alpha", "q", "entropy"):
+            assert float(x[k]) == pytest.approx(float(y[k]), rel=1e-3, abs=1e-3), k
+
+
+def test_sharded_over_two_fake_cpu_devices(smoke_run):
+    """A 1-seed run with seed 1, env-sharded over the 2 fake devices, reproduces agent 1 of
+    the in-process unsharded 2-seed run: sharding changes nothing, and a single-seed run equals
+    its agent in a multi-seed run."""
+    info, out = _sharded_result(smoke_run)
+    assert info["seed1"] == ["seed", "env"]
+    # each device holds 1 of the 2 env streams: (seeds, envs, slots, H, W, C)
+    assert info["seed1_frames_per_device"] == [[1, 1, 128, 12, 16, 3]]
+    # seed-sharded: each device holds one agent's params
+    assert info["two_seeds"] == ["seed", "env"] and info["two_seeds_params_per_device"] == [1]
+    _close(out / "seed1" / "metrics_per_seed.csv", smoke_run["dir"] / "metrics_per_seed.csv",
+           ("0",), ("1",))
+
+
+def test_make_mesh_rules():
+    devs = [jax.devices()[0]] * 1
+    assert loop.make_mesh(3, 4, devs) is None
+    with pytest.raises(GTRLError, match="must divide num_envs"):
+        loop.make_mesh(1, 3, list(range(2)))    # plain ints stand in for devices

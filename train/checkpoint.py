@@ -1,0 +1,251 @@
+"""Orbax checkpoints of the whole training state (params, optimisers, replay, env state, keys).
+
+Layout: RUN/checkpoints/<chunk>/{state, meta}; `meta` is JSON with the resolved config and the
+counters. Orbax writes each checkpoint into a temporary folder and renames it when complete, so
+a process killed mid-save leaves at worst a temporary folder that `latest` ignores: the newest
+*finished* checkpoint always loads. Saves are synchronous because the training loop donates
+the state's buffers to the next chunk.
+
+The state is stored as a flat dict of its non-empty leaves (orbax refuses zero-size arrays,
+which mjx.Data has), keyed by leaf index, with the leaves' key paths, shapes and dtypes in
+`meta["leaves"]`; restore checks them against the state this code builds and rebuilds the
+empty leaves. An agent's params are saved once more as item `params` so that evaluation can
+load them without the replay.
+
+Every failure to load (missing, corrupt, written by a different config or code) raises one
+GTRLError that says what to do.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+
+import jax
+import numpy as np
+
+from gtrl_jax.errors import GTRLError
+
+# Config fields that may differ between a checkpoint and the run that resumes it.
+RESUMABLE_CHANGES = ("total_steps", "checkpoint_every", "keep_checkpoints", "progress")
+
+
+def _manager(directory: pathlib.Path, keep: int | None, read_only: bool = False):
+    import orbax.checkpoint as ocp
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep, create=not read_only, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(directory.absolute(), options=options,
+                                 item_names=("state", "params", "meta"))
+
+
+def leaf_table(tree) -> list[dict]:
+    """Key path, shape and dtype of every leaf, in flattening order."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [{"path": jax.tree_util.keystr(path), "shape": list(leaf.shape),
+             "dtype": str(np.dtype(leaf.dtype))} for path, leaf in flat]
+
+
+def _flat_nonempty(tree) -> dict:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return {f"{i:05d}": leaf for i, leaf in enumerate(leaves) if leaf.size > 0}
+
+
+class Checkpoints:
+    """The checkpoints of one run folder: save, find the newest, restore."""
+
+    def __init__(self, run_dir: str | os.PathLike, keep: int = 3, read_only: bool = False):
+        self.directory = pathlib.Path(run_dir) / "checkpoints"
+        if read_only and not self.directory.is_dir():
+            raise GTRLError(f"{run_dir} has no checkpoints/ folder: pass a run folder written "
+                            f"by `gtrl train --out`")
+        self._mngr = _manager(self.directory, None if read_only else keep, read_only)
+
+    def steps(self) -> list[int]:
+        """Chunk numbers of the finished checkpoints, oldest first."""
+        return sorted(self._mngr.all_steps())
+
+    def latest(self) -> int | None:
+        steps = self.steps()
+        return steps[-1] if steps else None
+
+    def save(self, chunk: int, state, meta: dict, params=None) -> None:
+        """Save `state` (any pytree of arrays) as checkpoint `chunk`, plus `params` if given."""
+        import orbax.checkpoint as ocp
+        meta = {**meta, "leaves": leaf_table(state)}
+        items = {"state": ocp.args.StandardSave(_flat_nonempty(state)),
+                 "meta": ocp.args.JsonSave(meta)}
+        if params is not None:
+            items["params"] = ocp.args.StandardSave(params)
+        self._mngr.save(chunk, args=ocp.args.Composite(**items), force=True)
+        self._mngr.wait_until_finished()
+
+    def read_meta(self, chunk: int | None = None) -> dict:
+        """The JSON metadata of a checkpoint (default: the newest)."""
+        import orbax.checkpoint as ocp
+        chunk = self._pick(chunk)
+        try:
+            return self._mngr.restore(chunk, args=ocp.args.Composite(
+                meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
+            raise GTRLError(f"checkpoint {self.directory / str(chunk)} has unreadable metadata "
+                            f"({type(e).__name__}: {e}); delete that folder to fall back to "
+                            f"an older checkpoint") from None
+
+    def restore(self, abstract_state, chunk: int | None = None):
+        """(state, meta) of a checkpoint; `abstract_state` gives structure, shapes, dtypes and
+        shardings (jax.ShapeDtypeStruct leaves, e.g. from jax.eval_shape)."""
+        import orbax.checkpoint as ocp
+        chunk = self._pick(chunk)
+        meta = self.read_meta(chunk)
+        where = self.directory / str(chunk)
+        want = leaf_table(abstract_state)
+        have = meta.get("leaves")
+        if have != want:
+            diff = _first_difference(have or [], want)
+            raise GTRLError(f"checkpoint {where} holds a different training state than this "
+                            f"run builds ({diff}); it was written by another config or version "
+                            f"of gtrl: start a new --out folder")
+        leaves, treedef = jax.tree_util.tree_flatten(abstract_state)
+        target = {f"{i:05d}": leaf for i, leaf in enumerate(leaves) if _size(leaf.shape) > 0}
+        try:
+            out = self._mngr.restore(chunk, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target)))
+            flat = out["state"]
+        except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
+            raise GTRLError(f"checkpoint {where} is corrupt or incomplete ({type(e).__name__}: "
+                            f"{str(e).splitlines()[0][:300] if str(e) else ''}); delete that "
+                            f"folder to resume from an older one, or start a new --out "
+                            f"folder") from None
+        restored = []
+        for i, leaf in enumerate(leaves):
+            name = f"{i:05d}"
+            if name in target:
+                value = flat[name]
+                if tuple(value.shape) != tuple(leaf.shape) or value.dtype != leaf.dtype:
+                    raise GTRLError(f"checkpoint {where}: array {want[i]['path']} is "
+                                    f"{value.dtype}{tuple(value.shape)}, expected "
+                                    f"{leaf.dtype}{tuple(leaf.shape)}; start a new --out folder")
+                restored.append(value)
+            else:
+                restored.append(jax.device_put(np.zeros(leaf.shape, leaf.dtype), leaf.sharding)
+                                if getattr(leaf, "sharding", None) is not None
+                                else np.zeros(leaf.shape, leaf.dtype))
+        return jax.tree_util.tree_unflatten(treedef, restored), meta
+
+    def restore_params(self, chunk: int | None = None):
+        """The `params` item (numpy arrays, leading seed axis) and meta of a checkpoint."""
+        import orbax.checkpoint as ocp
+        chunk = self._pick(chunk)
+        meta = self.read_meta(chunk)
+        try:
+            params = self._mngr.restore(chunk, args=ocp.args.Composite(
+                params=ocp.args.StandardRestore()))["params"]
+        except Exception as e:  # noqa: BLE001
+            raise GTRLError(f"checkpoint {self.directory / str(chunk)} has no readable params "
+                            f"({type(e).__name__}); delete it or use an older one") from None
+        return params, meta
+
+    def _pick(self, chunk):
+        steps = self.steps()
+        if not steps:
+            raise GTRLError(f"no finished checkpoint in {self.directory}; nothing to resume "
+                            f"(run without --resume to start fresh)")
+        if chunk is None:
+            return steps[-1]
+        if chunk not in steps:
+            raise GTRLError(f"no checkpoint {chunk} in {self.directory}; have {steps}")
+        return chunk
+
+    def close(self):
+        self._mngr.close()
+
+
+def config_mismatch(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    """Dotted names of config fields that differ (ignoring RESUMABLE_CHANGES at top level)."""
+    diffs = []
+    for name in sorted(set(saved) | set(current)):
+        if not prefix and name in RESUMABLE_CHANGES:
+            continue
+        a, b = saved.get(name, "<missing>"), current.get(name, "<missing>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            diffs += config_mismatch(a, b, prefix + name + ".")
+        elif _norm(a) != _norm(b):
+            diffs.append(f"{prefix}{name}: checkpoint {a!r} vs now {b!r}")
+    return diffs
+
+
+def _size(shape) -> int:
+    return int(np.prod(shape)) if len(shape) else 1
+
+
+def _first_difference(have: list, want: list) -> str:
+    if len(have) != len(want):
+        return f"{len(have)} arrays saved, {len(want)} expected"
+    for h, w in zip(have, want):
+        if h != w:
+            return f"saved {h['path']} {h['dtype']}{h['shape']} vs now {w['path']} {w['dtype']}{w['shape']}"
+    return "no difference"
+
+
+def _norm(value):
+    if isinstance(value, (list, tuple)):
+        return [_norm(v) for v in value]
+    return value
+
+
+# ----------------------------------------------------------------------------- --init files
+# A pre-trained encoder/actor file is the policy export of `gtrl_jax.export.export_policy`
+# (what `gtrl export` and the imitation pre-training write): an .npz with one float32 array
+# per parameter under its '/'-joined name ('encoder/block_0/qkv/kernel', 'actor/mean/bias')
+# and '__meta__' = UTF-8 JSON holding the full ModelConfig under "model".
+
+# ModelConfig fields that only shape the critic: a pre-trained actor may differ in them.
+CRITIC_ONLY_FIELDS = ("critic_layout", "critic_encoder", "critic_hidden")
+
+
+def load_pretrained(path, model_cfg, template: dict) -> dict:
+    """{"encoder", "actor"} params from an export file, checked against this run's model.
+
+    `template` is a params dict of this run's networks (e.g. nets.init(key)) giving the
+    expected structure and shapes.
+    """
+    import dataclasses
+    import json
+    import zipfile
+
+    from gtrl_jax import inference
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise GTRLError(f"--init file {path!r} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        meta = json.loads(arrays.pop(inference.META_KEY).tobytes().decode("utf-8"))
+    except (zipfile.BadZipFile, OSError, ValueError, KeyError, UnicodeDecodeError) as e:
+        raise GTRLError(f"--init file {path!r} is not a gtrl policy export (.npz with "
+                        f"'{inference.META_KEY}'): {type(e).__name__}: {e}") from None
+    if meta.get("format") != inference.FORMAT:
+        raise GTRLError(f"--init file {path!r} has format {meta.get('format')!r}, expected "
+                        f"{inference.FORMAT!r}")
+    saved_model = meta.get("model", {})
+    current = dataclasses.asdict(model_cfg)
+    diffs = [f"{k}: file {saved_model.get(k)!r} vs run {v!r}" for k, v in current.items()
+             if k not in CRITIC_ONLY_FIELDS and _norm(saved_model.get(k)) != _norm(v)]
+    if diffs:
+        raise GTRLError(f"--init file {path!r} was trained with another model config "
+                        f"({'; '.join(diffs[:4])}); pass matching --model.* / --env.* flags")
+    out = {}
+    for part in ("encoder", "actor"):
+        flat, treedef = jax.tree_util.tree_flatten_with_path(template[part])
+        leaves = []
+        for key_path, leaf in flat:
+            name = part + "/" + "/".join(str(getattr(k, "key", k)) for k in key_path)
+            if name not in arrays:
+                raise GTRLError(f"--init file {path!r} lacks parameter {name!r}")
+            value = arrays[name]
+            if tuple(value.shape) != tuple(leaf.shape):
+                raise GTRLError(f"--init file {path!r}: {name} has shape {value.shape}, "
+                                f"this model needs {tuple(leaf.shape)}")
+            leaves.append(np.asarray(value, np.float32))
+        out[part] = jax.tree_util.tree_unflatten(treedef, leaves)
+    return out

@@ -1,0 +1,233 @@
+"""`TrainConfig` (frozen, validated) and the named presets `paper`, `fast`, `smoke`, `demo`.
+
+A TrainConfig nests the env's `EnvConfig` (field `env`) and the networks' `ModelConfig`
+(field `model`). On the command line every field is a flag: `--batch-size 64` for training
+fields, `--env.image-width 80` for env fields and `--model.blocks 4` for model fields, layered
+over a preset by `from_preset`. The model's image geometry (height, width, channels, frames)
+always follows the env's, so `--env.image-width 80` resizes both.
+
+Imports no jax (the CLI builds every parser at start-up).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+
+from gtrl_jax import configs
+from gtrl_jax.configs import check
+from gtrl_jax.errors import GTRLError
+from gtrl_jax.model_config import ModelConfig
+from envs.env_config import EnvConfig
+
+# EnvConfig field -> ModelConfig field that must agree (the networks read the env's images).
+IMAGE_FIELDS = {"image_height": "image_height", "image_width": "image_width",
+                "channels": "channels", "frames": "frames"}
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    world: str = "lab"
+    """World to train in: a name under envs/worlds/ (lab, office, open_room, ...) or a path to a world JSON."""
+    seeds: int = 1
+    """Independent agents trained together in one vmapped program (paper: 5 for learning curves)."""
+    seed: int = 0
+    """Base random seed; agent i uses seed + i, so agent i of a multi-seed run equals a 1-seed run with seed + i."""
+    num_envs: int = 1
+    """Parallel envs per agent."""
+    total_steps: int = 100_000
+    """Env steps per agent (all its envs together), rounded up to whole chunks (paper: 500 episodes x <= 200 steps)."""
+    chunk_steps: int = 1_000
+    """Env steps per agent in one compiled chunk; Python logs and checkpoints only between chunks."""
+    buffer_size: int = 20_000
+    """Replay frame slots per agent (each episode costs one extra slot for its first frame)."""
+    batch_size: int = 32
+    """Transitions per SAC gradient step."""
+    updates_per_step: int = 1
+    """SAC gradient steps per vectorised env step (update-to-data ratio = this / num_envs)."""
+    learning_starts: int = 1
+    """Transitions in the replay before the first gradient step (reference: from the first one)."""
+    random_steps: int = 0
+    """Env steps per agent with uniform random actions before the policy acts (reference: 0)."""
+    actor_lr: float = 1e-3
+    """Adam learning rate of the actor."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critic (and of the encoder in the shared layout)."""
+    alpha_lr: float = 1e-4
+    """Adam learning rate of log alpha."""
+    gamma: float = 0.999
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak rate of the target critic."""
+    target_every: int = 1
+    """Gradient steps between target-critic updates."""
+    init_alpha: float = 1.0
+    """Initial entropy temperature alpha."""
+    target_entropy: typing.Optional[float] = None
+    """Entropy target of the temperature loss; None = -action_dim (-2)."""
+    checkpoint_every: int = 10
+    """Chunks between checkpoints (the last chunk is always saved); 0 = only at the end."""
+    keep_checkpoints: int = 3
+    """Newest checkpoints kept in RUN/checkpoints/."""
+    progress: bool = True
+    """Show a progress bar."""
+    fast_compile: bool = False
+    """Compile with XLA backend optimisation level 0: about 2x faster compiles, slower steps (tests, tiny CPU runs)."""
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    """Env fields (flags --env.NAME)."""
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    """Network fields (flags --model.NAME); image geometry follows env."""
+
+    def __post_init__(self):
+        for name in ("seeds", "num_envs", "total_steps", "chunk_steps", "buffer_size",
+                     "batch_size", "target_every", "keep_checkpoints"):
+            value = getattr(self, name)
+            check(_is_int(value) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
+        for name in ("updates_per_step", "learning_starts", "random_steps", "checkpoint_every",
+                     "seed"):
+            value = getattr(self, name)
+            check(_is_int(value) and value >= 0, f"{name} must be an integer >= 0, got {value!r}")
+        check(self.chunk_steps % self.num_envs == 0,
+              f"chunk_steps ({self.chunk_steps}) must be a multiple of num_envs ({self.num_envs}): "
+              f"each iteration steps all envs once")
+        check(self.buffer_size // self.num_envs >= self.model.frames + 2,
+              f"buffer_size {self.buffer_size} is too small for {self.num_envs} envs "
+              f"(each env's replay stream needs >= frames + 2 = {self.model.frames + 2} slots)")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
+            value = getattr(self, name)
+            check(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
+                  f"{name} must be a finite number > 0, got {value!r}")
+        check(0 <= self.gamma < 1, f"gamma must be in [0, 1), got {self.gamma!r}")
+        check(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau!r}")
+        check(self.target_entropy is None or math.isfinite(self.target_entropy),
+              f"target_entropy must be finite or None, got {self.target_entropy!r}")
+        check(isinstance(self.world, str) and self.world != "", "world must be a name or a path")
+        check(isinstance(self.env, EnvConfig), f"env must be an EnvConfig, got {type(self.env)}")
+        check(isinstance(self.model, ModelConfig),
+              f"model must be a ModelConfig, got {type(self.model)}")
+        for env_name, model_name in IMAGE_FIELDS.items():
+            a, b = getattr(self.env, env_name), getattr(self.model, model_name)
+            check(a == b, f"env.{env_name}={a} but model.{model_name}={b}: the networks read the "
+                          f"env's images; set the env field only (the model follows it)")
+
+    @property
+    def num_chunks(self) -> int:
+        """Chunks of chunk_steps that cover total_steps."""
+        return -(-self.total_steps // self.chunk_steps)
+
+    @property
+    def resolved_target_entropy(self) -> float:
+        return -float(self.model.action_dim) if self.target_entropy is None else self.target_entropy
+
+    def to_dict(self) -> dict:
+        return configs.to_dict(self)
+
+
+def _tupled(cls, values: dict) -> dict:
+    """JSON lists back to tuples where the dataclass field is a tuple."""
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for k, v in values.items():
+        if isinstance(v, list) and typing.get_origin(hints.get(k)) is tuple:
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        out[k] = v
+    return out
+
+
+def with_image_geometry(env: EnvConfig, model: ModelConfig, model_overrides: dict) -> ModelConfig:
+    """The model with the env's image geometry; explicit conflicting model flags are an error."""
+    changes = {}
+    for env_name, model_name in IMAGE_FIELDS.items():
+        value = getattr(env, env_name)
+        if model_name in model_overrides and model_overrides[model_name] != value:
+            raise GTRLError(f"--model.{model_name.replace('_', '-')} {model_overrides[model_name]} "
+                            f"conflicts with the env's {env_name}={value}; set "
+                            f"--env.{env_name.replace('_', '-')} instead")
+        changes[model_name] = value
+    return configs.replace(model, **changes)
+
+
+def build(base: TrainConfig, train: dict | None = None, env: dict | None = None,
+          model: dict | None = None) -> TrainConfig:
+    """`base` with overrides of training, env and model fields (validated once, at the end)."""
+    train, env, model = dict(train or {}), dict(env or {}), dict(model or {})
+    for key in ("env", "model"):
+        if key in train:
+            raise GTRLError(f"set env/model fields with --{key}.NAME flags, not --{key}")
+    env_cfg = configs.replace(base.env, **env)
+    model_cfg = with_image_geometry(env_cfg, configs.replace(base.model, **model), model)
+    return configs.replace(base, env=env_cfg, model=model_cfg, **train)
+
+
+def from_dict(d: dict) -> TrainConfig:
+    """Inverse of `TrainConfig.to_dict` (the run folder's config.json)."""
+    d = dict(d)
+    try:
+        env = EnvConfig(**_tupled(EnvConfig, d.pop("env", {})))
+        model = ModelConfig(**_tupled(ModelConfig, d.pop("model", {})))
+        return TrainConfig(env=env, model=model, **_tupled(TrainConfig, d))
+    except TypeError as e:
+        raise GTRLError(f"config does not match this version of gtrl ({e}); start a new run "
+                        f"folder") from None
+
+
+def _preset(world: str, env: dict, model: dict, **train) -> TrainConfig:
+    env_cfg = EnvConfig(**env)
+    model_cfg = with_image_geometry(env_cfg, ModelConfig(**model), {})
+    return TrainConfig(world=world, env=env_cfg, model=model_cfg, **train)
+
+
+def _presets() -> dict[str, TrainConfig]:
+    tiny_model = dict(grid=(4, 4), dim=8, blocks=1, heads=1, head_dim=8, mlp_dim=16,
+                      actor_hidden=(16, 16), critic_hidden=(16, 8), conv_channels=(4, 8),
+                      conv_kernel=3, goal_embed_dim=8)
+    near_goals = dict(goal_min_distance=1.0, goal_max_distance=3.0)
+    return {
+        # REFERENCE.md: 1 env, batch 32, buffer 20 k, lr 1e-3 / 1e-3 / 1e-4 (alpha), gamma 0.999,
+        # tau 0.005 every step, one update per env step, 100 k env steps (500 x <= 200).
+        "paper": TrainConfig(),
+        # GPU: 64 envs, 8 updates of batch 256 per vector step = the paper's replay ratio
+        # (32 sampled transitions per env step) in 8x fewer, 8x larger batches. Provisional:
+        # not yet tuned for learning speed on a GPU.
+        "fast": _preset("lab", {}, {}, num_envs=64, total_steps=1_000_000, chunk_steps=16_384,
+                        buffer_size=100_000, batch_size=256, updates_per_step=8,
+                        learning_starts=2_048, random_steps=4_096, checkpoint_every=5),
+        # CI / laptop: tiny image and model, a few hundred steps; the whole run takes seconds.
+        "smoke": _preset("open_room", dict(image_width=16, image_height=12, max_steps=30,
+                                           **near_goals), tiny_model,
+                         num_envs=2, total_steps=200, chunk_steps=100, buffer_size=256,
+                         batch_size=16, learning_starts=16, checkpoint_every=1,
+                         keep_checkpoints=2, fast_compile=True),
+        # `make demo`: a CPU-sized run on the open room with near goals (~minutes on 2 cores).
+        "demo": _preset("open_room", dict(image_width=32, image_height=24, max_steps=60,
+                                          **near_goals),
+                        dict(tiny_model, dim=16, heads=2, head_dim=8, mlp_dim=64,
+                             actor_hidden=(64, 64), critic_hidden=(64, 32)),
+                        num_envs=16, total_steps=40_000, chunk_steps=2_048, buffer_size=20_000,
+                        batch_size=128, updates_per_step=2, learning_starts=512,
+                        random_steps=1_024, gamma=0.99, checkpoint_every=5),
+    }
+
+
+PRESETS: dict[str, TrainConfig] = _presets()
+
+
+def resolve_world(world: str) -> str:
+    """A world name with a file envs/worlds/NAME.json becomes that file's path; built-in names,
+    'procedural[:SEED]' and paths pass through (envs.make_env validates them)."""
+    from envs.world import BUILTIN_WORLDS, WORLDS_DIR
+    candidate = WORLDS_DIR / f"{world}.json"
+    if world not in BUILTIN_WORLDS and "/" not in world and candidate.is_file():
+        return str(candidate)
+    return world
+
+
+def preset(name: str) -> TrainConfig:
+    """The named preset (GTRLError listing the valid names otherwise)."""
+    if name not in PRESETS:
+        raise GTRLError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]

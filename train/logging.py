@@ -1,0 +1,223 @@
+"""Run-folder logging between compiled chunks: metrics.csv, TensorBoard, learning curve, progress bar.
+
+Files in RUN/:
+- metrics.csv: one row per chunk, means over seeds (and `_std` spreads) of env steps, episodes,
+  mean return, success / collision / time-out rates, losses, α, mean Q, steps/s.
+- metrics_per_seed.csv: the same per (chunk, seed), long format.
+- tb/: TensorBoard events (tensorboardX): seed means plus per-seed returns.
+- learning_curve.png: mean episode return and success rate vs env steps, mean ± std over seeds.
+A chunk whose losses are NaN/inf raises `TrainingDiverged` before anything of it is saved, so
+the last checkpoint stays the last good one.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import pathlib
+import time
+
+import numpy as np
+
+from gtrl_jax.errors import GTRLError
+
+LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss")
+COLUMNS = ("chunk", "env_steps", "episodes", "return", "return_std", "success_rate",
+           "success_rate_std", "collision_rate", "timeout_rate", "episode_length",
+           "critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy",
+           "steps_per_s", "updates_per_s", "wall_s")
+SEED_COLUMNS = ("chunk", "seed", "env_steps", "episodes", "return", "success_rate",
+                "collision_rate", "timeout_rate", "episode_length", "critic_loss",
+                "actor_loss", "alpha_loss", "alpha", "q", "entropy")
+
+
+class TrainingDiverged(GTRLError):
+    """A loss became NaN/inf: training stops; the last checkpoint is the last good state."""
+
+
+def check_finite(chunk: int, metrics: dict) -> None:
+    """Raise TrainingDiverged if any seed's loss of this chunk is NaN or inf."""
+    for key in LOSS_KEYS:
+        values = np.asarray(metrics[key], dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raise TrainingDiverged(
+                f"{key} became {values[bad[0]]} in chunk {chunk} (seed(s) {bad.tolist()}); "
+                f"stopped without saving this chunk, the newest checkpoint is the last good "
+                f"state. Lower the learning rates or check the reward scale, then --resume")
+
+
+def per_seed_rows(chunk: int, metrics: dict) -> list[dict]:
+    """Per-seed dicts of the logged quantities from a chunk's (seeds,) metric arrays."""
+    m = {k: np.asarray(v, np.float64) for k, v in metrics.items()}
+    episodes = m["episodes"]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ret = np.where(episodes > 0, m["return_sum"] / episodes, np.nan)
+        rate = {k: np.where(episodes > 0, m[k] / episodes, np.nan)
+                for k in ("success", "collision", "timeout")}
+        length = np.where(episodes > 0, m["length_sum"] / episodes, np.nan)
+    rows = []
+    for s in range(len(episodes)):
+        rows.append({"chunk": chunk, "seed": s, "env_steps": int(m["env_steps"][s]),
+                     "episodes": int(episodes[s]), "return": ret[s],
+                     "success_rate": rate["success"][s], "collision_rate": rate["collision"][s],
+                     "timeout_rate": rate["timeout"][s], "episode_length": length[s],
+                     **{k: m[k][s] for k in ("critic_loss", "actor_loss", "alpha_loss",
+                                             "alpha", "q", "entropy")}})
+    return rows
+
+
+def _nanmean(x):
+    x = np.asarray(x, np.float64)
+    return float(np.nanmean(x)) if np.isfinite(x).any() else math.nan
+
+
+def _nanstd(x):
+    x = np.asarray(x, np.float64)
+    return float(np.nanstd(x)) if np.isfinite(x).any() else math.nan
+
+
+def summary_row(rows: list[dict], steps_per_s: float, updates_per_s: float, wall_s: float) -> dict:
+    """Seed-mean row of metrics.csv from the per-seed rows of one chunk."""
+    out = {"chunk": rows[0]["chunk"], "env_steps": rows[0]["env_steps"],
+           "episodes": int(sum(r["episodes"] for r in rows))}
+    for key in ("return", "success_rate", "collision_rate", "timeout_rate", "episode_length",
+                "critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy"):
+        out[key] = _nanmean([r[key] for r in rows])
+    out["return_std"] = _nanstd([r["return"] for r in rows])
+    out["success_rate_std"] = _nanstd([r["success_rate"] for r in rows])
+    out.update(steps_per_s=steps_per_s, updates_per_s=updates_per_s, wall_s=wall_s)
+    return out
+
+
+def _rewrite_upto(path: pathlib.Path, columns, last_chunk: int) -> None:
+    """Keep the header and rows with chunk <= last_chunk (a resumed run replays the rest)."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["chunk"]) <= last_chunk]
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, columns)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def read_csv(path) -> list[dict]:
+    """Rows of a metrics csv with numbers as floats."""
+    with open(path, newline="") as f:
+        return [{k: float(v) if v not in ("", "nan") else math.nan for k, v in r.items()}
+                for r in csv.DictReader(f)]
+
+
+class RunLogger:
+    """Writes one chunk at a time. Rows of chunks >= `start_chunk` already in the files (an
+    interrupted run's chunks after its last checkpoint) are dropped: the resumed run redoes
+    them. `enabled=False` (non-lead hosts) only checks for NaN."""
+
+    def __init__(self, run_dir, total_steps: int, num_seeds: int, start_chunk: int = 0,
+                 start_steps: int = 0, progress: bool = True, tensorboard: bool = True,
+                 enabled: bool = True):
+        self.dir = pathlib.Path(run_dir)
+        self.enabled = enabled
+        self.csv = self.dir / "metrics.csv"
+        self.seed_csv = self.dir / "metrics_per_seed.csv"
+        self.num_seeds = num_seeds
+        self._tb = None
+        self._bar = None
+        self._t0 = time.perf_counter()
+        if not enabled:
+            return
+        self.dir.mkdir(parents=True, exist_ok=True)
+        _rewrite_upto(self.csv, COLUMNS, start_chunk - 1)
+        _rewrite_upto(self.seed_csv, SEED_COLUMNS, start_chunk - 1)
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+            self._tb = SummaryWriter(str(self.dir / "tb"))
+        if progress:
+            from tqdm import tqdm
+            self._bar = tqdm(total=total_steps, initial=start_steps, unit="step",
+                             dynamic_ncols=True, desc="env steps/agent")
+
+    def log_chunk(self, chunk: int, metrics: dict, steps_this_chunk: int,
+                  updates_this_chunk: int, seconds: float) -> dict:
+        """Check, write and display one chunk; `metrics` maps names to (seeds,) arrays."""
+        check_finite(chunk, metrics)
+        rows = per_seed_rows(chunk, metrics)
+        if not self.enabled:
+            return summary_row(rows, 0.0, 0.0, 0.0)
+        agg = self.num_seeds / max(seconds, 1e-9)
+        summary = summary_row(rows, steps_this_chunk * agg, updates_this_chunk * agg,
+                              time.perf_counter() - self._t0)
+        for path, columns, data in ((self.csv, COLUMNS, [summary]),
+                                    (self.seed_csv, SEED_COLUMNS, rows)):
+            new = not path.exists()
+            with path.open("a", newline="") as f:
+                w = csv.DictWriter(f, columns)
+                if new:
+                    w.writeheader()
+                w.writerows(data)
+        if self._tb is not None:
+            step = summary["env_steps"]
+            for key in COLUMNS[2:]:
+                if math.isfinite(summary[key]):
+                    self._tb.add_scalar(f"train/{key}", summary[key], step)
+            for r in rows:
+                if math.isfinite(r["return"]):
+                    self._tb.add_scalar(f"seed_{r['seed']}/return", r["return"], step)
+            self._tb.flush()
+        if self._bar is not None:
+            self._bar.update(steps_this_chunk)
+            self._bar.set_postfix(steps_s=f"{summary['steps_per_s']:.0f}",
+                                  ret=f"{summary['return']:.1f}",
+                                  success=f"{summary['success_rate']:.2f}")
+        return summary
+
+    def close(self):
+        if self._bar is not None:
+            self._bar.close()
+        if self._tb is not None:
+            self._tb.close()
+        if self.enabled and self.seed_csv.exists():
+            plot_learning_curve(self.seed_csv, self.dir / "learning_curve.png")
+
+
+def plot_learning_curve(seed_csv, png_path) -> None:
+    """Episode return and success rate vs env steps: mean over seeds ± one std."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_csv(seed_csv)
+    if not rows:
+        return
+    steps = sorted({r["env_steps"] for r in rows})
+    seeds = sorted({int(r["seed"]) for r in rows})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, key, label in ((axes[0], "return", "episode return"),
+                           (axes[1], "success_rate", "success rate")):
+        grid = np.full((len(seeds), len(steps)), np.nan)
+        for r in rows:
+            grid[seeds.index(int(r["seed"])), steps.index(r["env_steps"])] = r[key]
+        with np.errstate(invalid="ignore"), _quiet():
+            mean, std = np.nanmean(grid, 0), np.nanstd(grid, 0)
+        ax.plot(steps, mean, color="C0", label=f"mean of {len(seeds)} seed(s)")
+        ax.fill_between(steps, mean - std, mean + std, color="C0", alpha=0.25, label="± std")
+        ax.set_xlabel("env steps per agent")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+
+
+class _quiet:
+    """Silence numpy's 'mean of empty slice' for chunks without finished episodes."""
+
+    def __enter__(self):
+        import warnings
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        self._w.__exit__(*exc)
