@@ -106,6 +106,14 @@ class JaxPolicy:
         nets = make_networks(model_cfg)
         self._act = jax.jit(lambda p, obs: nets.deterministic_action(p, obs)[0])
 
+    @classmethod
+    def from_checkpoint(cls, run_dir, chunk: int | None = None, agent: int = 0) -> "JaxPolicy":
+        """The twin of `gtrl export --run run_dir --seed agent` (newest chunk by default)."""
+        from train.checkpoint import load_agent
+
+        params, cfg, _ = load_agent(run_dir, chunk, agent)
+        return cls(params, cfg.model, v_max=cfg.env.v_max, omega_max=cfg.env.omega_max)
+
     def act_normalized(self, image_stack, goal) -> np.ndarray:
         obs = {"image": np.asarray(image_stack)[None], "goal": np.asarray(goal, np.float32)[None]}
         return np.asarray(self._act(self.params, obs))

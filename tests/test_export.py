@@ -130,3 +130,55 @@ def test_runtime_imports_without_jax(exported):
             "assert not bad, bad\n")
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
+
+
+# --- from a trained run: `gtrl export` + parity on real env observations ---------------------
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    from train import config as tc
+    from train.commands.train import train
+
+    out = tmp_path_factory.mktemp("exportrun") / "run"
+    train(tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False}), out, preset="smoke")
+    return out
+
+
+def test_gtrl_export_of_a_run_matches_its_jax_twin_on_env_observations(smoke_run, tmp_path):
+    from envs import make_env
+    from train import cli
+    from train import config as tc
+    from train.checkpoint import load_agent
+
+    out = tmp_path / "policy.npz"
+    assert cli.main(["export", "--run", str(smoke_run), "--out", str(out), "--seed", "1"]) == 0
+    policy = inference.load(out)
+    twin = JaxPolicy.from_checkpoint(smoke_run, agent=1)
+    other = JaxPolicy.from_checkpoint(smoke_run, agent=0)
+    _, cfg, _ = load_agent(smoke_run, None, 1)
+    env = make_env(tc.resolve_world(cfg.world), cfg.env)
+    assert policy.meta["v_max"] == cfg.env.v_max and "agent 1" in policy.meta["source"]
+    keys = jax.random.split(jax.random.PRNGKey(7), 4)
+    states = [env.reset(k) for k in keys]
+    states.append(env.step(states[0], np.array([0.5, -0.3], np.float32)))
+    differs = False
+    for st in states:
+        image, goal = np.asarray(st.obs["image"]), np.asarray(st.obs["goal"])
+        a_np = policy.act_normalized(image, goal)
+        np.testing.assert_allclose(a_np, twin.act_normalized(image, goal), atol=1e-5)
+        differs |= bool(np.max(np.abs(a_np - other.act_normalized(image, goal))) > 1e-4)
+    assert differs  # the file holds agent 1, not agent 0
+
+
+def test_gtrl_export_bad_input(smoke_run, tmp_path, capsys):
+    from train import cli
+
+    cases = [(["--run", str(smoke_run), "--out", str(tmp_path / "p.npz"), "--seed", "5"],
+              "out of range"),
+             (["--run", str(smoke_run), "--out", str(tmp_path / "p.txt")], "must end in .npz"),
+             (["--run", str(tmp_path / "none"), "--out", str(tmp_path / "p.npz")], "not a folder")]
+    for argv, message in cases:
+        assert cli.main(["export", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+    assert not (tmp_path / "p.npz").exists()

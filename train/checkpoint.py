@@ -249,3 +249,19 @@ def load_pretrained(path, model_cfg, template: dict) -> dict:
             leaves.append(np.asarray(value, np.float32))
         out[part] = jax.tree_util.tree_unflatten(treedef, leaves)
     return out
+
+
+def load_agent(run_dir, chunk: int | None, agent: int):
+    """(params of one agent, TrainConfig, checkpoint meta) from a run's checkpoint."""
+    from train import config as tc
+
+    ckpts = Checkpoints(run_dir, read_only=True)
+    try:
+        params, meta = ckpts.restore_params(chunk)
+    finally:
+        ckpts.close()
+    cfg = tc.from_dict(meta["config"])
+    if not 0 <= agent < cfg.seeds:
+        raise GTRLError(f"agent/seed index {agent} out of range: the run trained {cfg.seeds} "
+                        f"agent(s), indices 0..{cfg.seeds - 1}")
+    return jax.tree_util.tree_map(lambda x: np.asarray(x[agent]), params), cfg, meta

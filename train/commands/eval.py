@@ -31,7 +31,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", default=None, help="where to write the JSON results")
 
 
-def _source(args):
+def checkpoint_source(args):
+    """(run folder, chunk or None) from --run / --checkpoint (shared with `gtrl export`)."""
     if args.run is not None:
         run_dir, chunk = pathlib.Path(args.run), None
         if not run_dir.is_dir():
@@ -61,7 +62,7 @@ def _agents(spec: str, seeds: int) -> list[int]:
 def run(args) -> int:
     if args.eval_seeds < 1 or args.episodes < 1:
         raise GTRLError("--eval-seeds and --episodes must be >= 1")
-    run_dir, chunk = _source(args)
+    run_dir, chunk = checkpoint_source(args)
     results = evaluate_run(run_dir, chunk, args.world, args.eval_seeds, args.episodes,
                            args.agents, args.json)
     print(results["table"])

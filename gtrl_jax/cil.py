@@ -1,0 +1,105 @@
+"""The MultiModal-CIL baseline (Xiao et al. 2020, 'command input' variant): imitation only.
+
+The paper picks the command-input architecture of MultiModal CIL and feeds the goal vector as
+the command. Here (RGB only, no speed measurement in this env):
+
+    image features = global-average-pooled ConvNet (ModelConfig conv_channels/kernel/stride)
+    command        = ReLU MLP on the goal state (d_hat, dphi_hat), two layers of goal_embed_dim
+    action         = tanh(MLP(concat(image features, command))) with actor_hidden ReLU layers
+
+Unlike the GTRL encoders, the goal never enters perception: it conditions only the decision
+head (the 'goal as a condition' design the paper contrasts GoT with). It has no critic and is
+not trained by RL; `CILPolicy.deterministic_action` makes it usable by eval/protocol.py.
+Parameters are saved as an .npz of '/'-joined names plus a `__meta__` JSON (format 'gtrl-cil').
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gtrl_jax.encoders import Conv, Linear, check_observation, dummy_observation
+from gtrl_jax.errors import GTRLError
+from gtrl_jax.model_config import ModelConfig
+
+FORMAT = "gtrl-cil"
+
+
+class CILNet(nn.Module):
+    """obs -> action in [-1, 1]^2 (see the module docstring)."""
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, obs):
+        cfg = self.cfg
+        image, goal = check_observation(obs, cfg)
+        x = image.astype(jnp.float32) / 255.0
+        for i, features in enumerate(cfg.conv_channels):
+            x = nn.relu(Conv(features, cfg.conv_kernel, cfg.conv_stride, name=f"conv_{i}")(x))
+        feats = x.mean(axis=(1, 2))
+        c = goal
+        for i in range(2):
+            c = nn.relu(Linear(cfg.goal_embed_dim, name=f"command_{i}")(c))
+        h = jnp.concatenate([feats, c], axis=-1)
+        for i, width in enumerate(cfg.actor_hidden):
+            h = nn.relu(Linear(width, name=f"hidden_{i}")(h))
+        return jnp.tanh(Linear(cfg.action_dim, name="action")(h))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CILPolicy:
+    """Stateless wrapper with the `init` / `deterministic_action` interface of Networks."""
+    config: ModelConfig
+
+    @property
+    def net(self) -> CILNet:
+        return CILNet(self.config)
+
+    def init(self, key) -> dict:
+        return {"cil": self.net.init(key, dummy_observation(self.config))["params"]}
+
+    def deterministic_action(self, params, obs):
+        return self.net.apply({"params": params["cil"]}, obs)
+
+
+def save(params, model_cfg: ModelConfig, path, *, v_max: float, omega_max: float,
+         goal_lambda: float) -> None:
+    """Write CIL parameters + meta to `path` (.npz, atomic)."""
+    from gtrl_jax.export import flatten, write_npz_atomic
+
+    arrays = flatten(params)
+    meta = {"format": FORMAT, "model": dataclasses.asdict(model_cfg), "v_max": float(v_max),
+            "omega_max": float(omega_max), "goal_lambda": float(goal_lambda)}
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)
+    write_npz_atomic(path, arrays)
+
+
+def load(path) -> tuple[dict, ModelConfig, dict]:
+    """(params, ModelConfig, meta) from a file written by `save`."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        meta = json.loads(arrays.pop("__meta__").tobytes().decode("utf-8"))
+    except (zipfile.BadZipFile, OSError, ValueError, KeyError, UnicodeDecodeError) as e:
+        raise GTRLError(f"{path!r} is not a CIL policy file: {type(e).__name__}: {e}") from None
+    if meta.get("format") != FORMAT:
+        raise GTRLError(f"{path!r} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["model"].items()})
+    template = CILPolicy(cfg).init(jax.random.PRNGKey(0))
+    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = []
+    for key_path, leaf in flat:
+        name = "/".join(str(getattr(k, "key", k)) for k in key_path)
+        if name not in arrays or arrays[name].shape != leaf.shape:
+            raise GTRLError(f"{path!r}: parameter {name!r} is missing or has the wrong shape")
+        leaves.append(jnp.asarray(arrays[name]))
+    return jax.tree_util.tree_unflatten(treedef, leaves), cfg, meta
+
+
+__all__ = ["CILNet", "CILPolicy", "save", "load", "FORMAT"]

@@ -1,0 +1,53 @@
+"""`gtrl export`: a trained actor -> plain numpy weights for the robot runtime.
+
+    gtrl export --run runs/paper --out policy.npz [--seed 2]
+    gtrl export --checkpoint runs/paper/checkpoints/49 --out policy.npz
+
+Writes (atomically) one `.npz`: the actor's encoder + head arrays under '/'-joined names and a
+`__meta__` JSON with everything the runtime needs (model, image size, frame stack, goal
+normaliser, action mapping, source checkpoint, format version). Load it with
+`gtrl_jax.inference.load` — numpy only. The file also works as `gtrl train --init`.
+"""
+from __future__ import annotations
+
+import pathlib
+
+from gtrl_jax.errors import GTRLError
+from train.commands.eval import checkpoint_source
+
+NAME = "export"
+HELP = "Export a trained actor to a numpy .npz that gtrl_jax.inference loads without jax"
+
+
+def add_arguments(parser) -> None:
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--run", help="run folder written by `gtrl train` (its newest checkpoint)")
+    src.add_argument("--checkpoint", help="one checkpoint folder, RUN/checkpoints/<chunk>")
+    parser.add_argument("--out", required=True, help="output file, e.g. policy.npz")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="which agent of a multi-seed run (index 0..seeds-1)")
+
+
+def run(args) -> int:
+    out = pathlib.Path(args.out)
+    if out.suffix != ".npz":
+        raise GTRLError(f"--out {out} must end in .npz")
+    run_dir, chunk = checkpoint_source(args)
+    meta = export_run(run_dir, chunk, args.seed, out)
+    print(f"gtrl export: wrote {out} ({meta['model']['encoder']}, "
+          f"{meta['image_width']}x{meta['image_height']}x{meta['channels']}x{meta['frames']}, "
+          f"from {meta['source']})")
+    return 0
+
+
+def export_run(run_dir, chunk, agent: int, out) -> dict:
+    """Export agent `agent` of a run's checkpoint (newest when chunk is None)."""
+    from gtrl_jax.export import export_policy
+    from train.checkpoint import load_agent
+
+    params, cfg, meta = load_agent(run_dir, chunk, agent)
+    source = f"{pathlib.Path(run_dir) / 'checkpoints' / str(meta['chunk'])} (agent {agent}, " \
+             f"seed {cfg.seed + agent}, {meta['env_steps']} env steps)"
+    return export_policy(params, cfg.model, out, v_max=cfg.env.v_max,
+                         omega_max=cfg.env.omega_max, goal_lambda=cfg.env.lambda_goal,
+                         source=source)

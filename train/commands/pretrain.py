@@ -1,0 +1,60 @@
+"""`gtrl pretrain`: imitation pre-training (DIL) of encoder + actor on expert demonstrations.
+
+    gtrl pretrain --demos demos/ --model got --out pretrain/
+    gtrl train --preset paper --out runs/gtrl --init pretrain/policy.npz     # = GTRL
+    gtrl pretrain --demos demos/ --model cil --out cil/ --eval-seeds 20 --eval-episodes 50
+
+The image geometry comes from the dataset; other --model.* flags must match the later
+`gtrl train` run (its --init check compares them). --eval-episodes > 0 also runs the paper's
+evaluation protocol on the pre-trained policy by itself (the BC policy's own success rate;
+the only evaluation the MultiModal-CIL baseline gets).
+"""
+from __future__ import annotations
+
+from gtrl_jax import configs
+from gtrl_jax.model_config import ModelConfig
+
+NAME = "pretrain"
+HELP = "Imitation pre-training (DIL) of got/vit/convnet encoder + actor, or the MultiModal-CIL baseline"
+
+
+def add_arguments(parser) -> None:
+    from train.pretrain import KINDS, PretrainConfig
+
+    parser.add_argument("--demos", required=True, help="dataset folder written by `gtrl collect`")
+    parser.add_argument("--model", default="got", choices=KINDS,
+                        help="got / vit / convnet (encoder + actor for `gtrl train --init`) or cil")
+    parser.add_argument("--out", required=True, help="output folder to create (must be new or empty)")
+    parser.add_argument("--eval-seeds", type=int, default=20, help="evaluation seeds (with --eval-episodes)")
+    parser.add_argument("--eval-episodes", type=int, default=0,
+                        help="episodes per evaluation seed of the pre-trained policy (0 = skip)")
+    parser.add_argument("--world", default=None, help="evaluation world (default: the dataset's)")
+    configs.add_arguments(parser, PretrainConfig)
+    configs.add_arguments(parser, ModelConfig, prefix="model.")
+
+
+def run(args) -> int:
+    import pathlib
+
+    from eval import protocol
+    from gtrl_jax import demos as demos_io
+    from gtrl_jax.errors import GTRLError
+    from train import pretrain as pt
+
+    if args.eval_episodes < 0 or args.eval_seeds < 1:
+        raise GTRLError("--eval-episodes must be >= 0 and --eval-seeds >= 1")
+    demos = demos_io.load(args.demos)
+    cfg = pt.PretrainConfig(**configs.overrides(args, pt.PretrainConfig))
+    model_cfg = pt.model_for_demos(demos, args.model, configs.overrides(args, ModelConfig, prefix="model."))
+    summary = pt.pretrain(demos, model_cfg, cfg, args.out, kind=args.model)
+    print(f"gtrl pretrain: {args.out}: best val RMSE {summary['best_val_rmse']:.4f} at epoch "
+          f"{summary['best_epoch']} (untrained {summary['untrained_val_rmse']:.4f}); "
+          f"policy {summary['policy']}")
+    if args.eval_episodes:
+        world = args.world or demos.manifest.get("world")
+        res = pt.evaluate_bc(summary["policy"], world, pt.env_config_of(demos),
+                             args.eval_seeds, args.eval_episodes)
+        path = pathlib.Path(args.out) / f"eval_{str(world).replace(':', '_').replace('/', '_')}.json"
+        protocol.write_json(path, res)
+        print(protocol.format_table([res], [args.model]))
+    return 0

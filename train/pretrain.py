@@ -1,0 +1,291 @@
+"""Imitation pre-training (DIL): regress tanh(actor mean) on the expert's actions.
+
+    result = pretrain(demos, model_cfg, PretrainConfig(), out_dir, kind="got")
+
+Loss: RMSE between tanh(mean) and the expert action (the reference code's criterion), Adam with
+global-norm gradient clipping, minibatches drawn without replacement each epoch (the last
+partial batch is dropped; shuffling changes it every epoch). The split is 80/20 by EPISODE
+(gtrl_jax.demos.split_episodes). Epoch 0 is the untrained model's validation loss; training
+stops at `epochs` or after `patience` epochs without a better validation loss, and the
+best-validation parameters are kept. Frames live on the device once; stacks are rebuilt per
+batch on the device (one gather), so memory is the dataset's frames, not its stacks.
+
+Outputs in out_dir: loss.csv (epoch, train_rmse, val_rmse), loss.png, summary.json and the
+policy file: policy.npz in the export format (encoder + actor, what `gtrl train --init` loads)
+for got/vit/convnet, or cil.npz for the MultiModal-CIL baseline (gtrl_jax/cil.py).
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from gtrl_jax import configs
+from gtrl_jax.configs import check
+from gtrl_jax.errors import GTRLError
+from gtrl_jax.model_config import ModelConfig
+
+KINDS = ("got", "vit", "convnet", "cil")
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    """Optimiser, split and stopping rule of imitation pre-training (reference values)."""
+
+    epochs: int = 100
+    """Maximum training epochs."""
+    patience: int = 10
+    """Stop after this many epochs without a better validation RMSE."""
+    learning_rate: float = 1e-3
+    """Adam learning rate."""
+    batch_size: int = 32
+    """Minibatch size (capped at the training set size)."""
+    grad_clip: float = 10.0
+    """Global gradient-norm clip."""
+    val_fraction: float = 0.2
+    """Fraction of episodes held out for validation."""
+    seed: int = 0
+    """Seed of the split, the shuffling and the initial parameters."""
+
+    def __post_init__(self):
+        for name in ("epochs", "patience", "batch_size"):
+            v = getattr(self, name)
+            check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+                  f"PretrainConfig.{name} must be an integer >= 1, got {v!r}")
+        for name in ("learning_rate", "grad_clip"):
+            v = getattr(self, name)
+            check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0,
+                  f"PretrainConfig.{name} must be a positive number, got {v!r}")
+        check(0.0 < self.val_fraction < 1.0,
+              f"PretrainConfig.val_fraction must lie in (0, 1), got {self.val_fraction!r}")
+
+
+def model_for_demos(demos, kind: str, model_overrides: dict | None = None) -> ModelConfig:
+    """ModelConfig with the dataset's image geometry (conflicting --model.* flags are an error)."""
+    from envs.env_config import EnvConfig
+    from train.config import with_image_geometry
+
+    if kind not in KINDS:
+        raise GTRLError(f"--model must be one of {list(KINDS)}, got {kind!r}")
+    model_overrides = dict(model_overrides or {})
+    encoder = "convnet" if kind == "cil" else kind
+    if model_overrides.pop("encoder", encoder) != encoder:
+        raise GTRLError(f"--model.encoder conflicts with --model {kind}; drop --model.encoder")
+    env_cfg = env_config_of(demos)
+    assert isinstance(env_cfg, EnvConfig)
+    base = configs.replace(ModelConfig(), **model_overrides, encoder=encoder)
+    return with_image_geometry(env_cfg, base, model_overrides)
+
+
+def env_config_of(demos):
+    """The EnvConfig the dataset was collected with (from its manifest)."""
+    from envs.env_config import EnvConfig
+
+    raw = demos.manifest.get("env")
+    if not isinstance(raw, dict):
+        raise GTRLError("the dataset manifest has no env config; collect it again with `gtrl collect`")
+    try:
+        return EnvConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+    except TypeError as e:
+        raise GTRLError(f"the dataset's env config does not match this gtrl version ({e})") from None
+
+
+def make_policy(kind: str, model_cfg: ModelConfig):
+    """(object with init/deterministic_action, names of the trained parameter groups)."""
+    if kind == "cil":
+        from gtrl_jax.cil import CILPolicy
+        return CILPolicy(model_cfg), ("cil",)
+    from gtrl_jax.networks import make_networks
+    return make_networks(model_cfg), ("encoder", "actor")
+
+
+def _batch_obs(frames, stack_idx, goal, idx):
+    """On-device observation dict of steps idx: stacks rebuilt from per-step frames."""
+    f = frames[stack_idx[idx]]                       # (B, K, H, W, C), oldest first
+    b, k, h, w, c = f.shape
+    image = jnp.moveaxis(f, 1, 3).reshape(b, h, w, k * c)   # newest frame in the last C channels
+    return {"image": image, "goal": goal[idx]}
+
+
+def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: str = "got",
+             log=print) -> dict:
+    """Train, write the outputs (see the module docstring) and return the summary dict."""
+    from gtrl_jax import demos as demos_io
+
+    if kind not in KINDS:
+        raise GTRLError(f"--model must be one of {list(KINDS)}, got {kind!r}")
+    out = pathlib.Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise GTRLError(f"--out {out} already exists and is not empty; choose a new folder")
+    shape = tuple(demos.frames.shape[1:])
+    want = (model_cfg.image_height, model_cfg.image_width, model_cfg.channels)
+    if shape != want:
+        raise GTRLError(f"the dataset's frames are {shape} (H, W, C) but the model expects {want}")
+    train_idx, val_idx = demos_io.split_episodes(demos, cfg.val_fraction, cfg.seed)
+    bs = min(cfg.batch_size, len(train_idx))
+    policy, groups = make_policy(kind, model_cfg)
+    key_init, key_shuffle = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    params = {g: p for g, p in policy.init(key_init).items() if g in groups}
+
+    frames = jnp.asarray(demos.frames)
+    stack_idx = jnp.asarray(demos.stack_indices(model_cfg.frames), jnp.int32)
+    goal = jnp.asarray(demos.goal, jnp.float32)
+    action = jnp.asarray(demos.action, jnp.float32)
+    tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(cfg.learning_rate))
+    opt_state = tx.init(params)
+
+    def sq_err(p, idx):
+        pred = policy.deterministic_action(p, _batch_obs(frames, stack_idx, goal, idx))
+        return jnp.square(pred - action[idx])
+
+    def rmse(p, idx):
+        return jnp.sqrt(jnp.mean(sq_err(p, idx)))
+
+    @jax.jit
+    def train_epoch(p, o, batches):
+        def step(carry, idx):
+            p, o = carry
+            loss, grads = jax.value_and_grad(rmse)(p, idx)
+            updates, o = tx.update(grads, o, p)
+            return (optax.apply_updates(p, updates), o), loss
+        (p, o), losses = jax.lax.scan(step, (p, o), batches)
+        return p, o, losses.mean()
+
+    n_val_batches = -(-len(val_idx) // bs)
+    val_pad = np.zeros(n_val_batches * bs, np.int32)
+    val_pad[:len(val_idx)] = val_idx
+    val_mask = np.zeros(n_val_batches * bs, np.float32)
+    val_mask[:len(val_idx)] = 1.0
+    val_batches = jnp.asarray(val_pad.reshape(n_val_batches, bs))
+    val_masks = jnp.asarray(val_mask.reshape(n_val_batches, bs))
+
+    @jax.jit
+    def val_rmse(p):
+        def one(total, xs):
+            idx, m = xs
+            return total + jnp.sum(sq_err(p, idx).mean(-1) * m), None
+        total, _ = jax.lax.scan(one, jnp.float32(0.0), (val_batches, val_masks))
+        return jnp.sqrt(total / len(val_idx))
+
+    n_batches = len(train_idx) // bs
+    train_idx = jnp.asarray(train_idx, jnp.int32)
+    host = lambda t: jax.tree_util.tree_map(np.asarray, t)
+    untrained = float(val_rmse(params))
+    rows = [{"epoch": 0, "train_rmse": math.nan, "val_rmse": untrained}]
+    best, best_epoch, best_params, since = untrained, 0, host(params), 0
+    log(f"gtrl pretrain: {kind}, {len(train_idx)} train / {len(val_idx)} val steps, "
+        f"batch {bs}; untrained val RMSE {untrained:.4f}")
+    for epoch in range(1, cfg.epochs + 1):
+        perm = jax.random.permutation(jax.random.fold_in(key_shuffle, epoch), train_idx)
+        batches = perm[:n_batches * bs].reshape(n_batches, bs)
+        params, opt_state, train_loss = train_epoch(params, opt_state, batches)
+        val = float(val_rmse(params))
+        rows.append({"epoch": epoch, "train_rmse": float(train_loss), "val_rmse": val})
+        if not math.isfinite(val):
+            raise GTRLError(f"validation loss became {val} at epoch {epoch}; lower --learning-rate")
+        if val < best:
+            best, best_epoch, best_params, since = val, epoch, host(params), 0
+        else:
+            since += 1
+        if epoch % 10 == 0 or epoch == 1:
+            log(f"  epoch {epoch}: train {float(train_loss):.4f}, val {val:.4f} (best {best:.4f} @ {best_epoch})")
+        if since >= cfg.patience:
+            break
+    out.mkdir(parents=True, exist_ok=True)
+    _write_curve(out, rows)
+    env_cfg = env_config_of(demos)
+    meta_kw = dict(v_max=env_cfg.v_max, omega_max=env_cfg.omega_max, goal_lambda=env_cfg.lambda_goal)
+    if kind == "cil":
+        from gtrl_jax import cil
+        policy_path = out / "cil.npz"
+        cil.save(best_params, model_cfg, policy_path, **meta_kw)
+    else:
+        from gtrl_jax.export import export_policy
+        policy_path = out / "policy.npz"
+        export_policy(best_params, model_cfg, policy_path, source=f"gtrl pretrain {kind} "
+                      f"(demos {demos.manifest.get('world')}, best epoch {best_epoch})", **meta_kw)
+    summary = {"kind": kind, "policy": str(policy_path), "epochs_run": rows[-1]["epoch"],
+               "best_epoch": best_epoch, "best_val_rmse": best, "untrained_val_rmse": untrained,
+               "train_steps": int(len(train_idx)), "val_steps": int(len(val_idx)),
+               "world": demos.manifest.get("world"), "config": dataclasses.asdict(cfg),
+               "model": dataclasses.asdict(model_cfg)}
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    os.replace(tmp, out / "summary.json")
+    return summary
+
+
+def _write_curve(out: pathlib.Path, rows: list[dict]) -> None:
+    with open(out / "loss.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["epoch", "train_rmse", "val_rmse"])
+        w.writeheader()
+        w.writerows(rows)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ep = [r["epoch"] for r in rows]
+    ax.plot(ep[1:], [r["train_rmse"] for r in rows[1:]], label="train")
+    ax.plot(ep, [r["val_rmse"] for r in rows], label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("RMSE of tanh(mean) vs expert")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "loss.png", dpi=100)
+    plt.close(fig)
+
+
+def load_bc_policy(path):
+    """(policy object with deterministic_action, params, ModelConfig) from policy.npz or cil.npz."""
+    import zipfile
+
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        found = [p for p in ("policy.npz", "cil.npz") if os.path.isfile(os.path.join(path, p))]
+        if not found:
+            raise GTRLError(f"{path} holds neither policy.npz nor cil.npz; run `gtrl pretrain` first")
+        path = os.path.join(path, found[0])
+    if not os.path.isfile(path):
+        raise GTRLError(f"policy file {path!r} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(data["__meta__"].tobytes().decode("utf-8"))
+    except (zipfile.BadZipFile, OSError, ValueError, KeyError, UnicodeDecodeError) as e:
+        raise GTRLError(f"{path!r} is not a gtrl policy file: {type(e).__name__}: {e}") from None
+    if meta.get("format") == "gtrl-cil":
+        from gtrl_jax import cil
+        params, model_cfg, _ = cil.load(path)
+        return cil.CILPolicy(model_cfg), params, model_cfg
+    from gtrl_jax.networks import make_networks
+    from train.checkpoint import load_pretrained
+
+    model_cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in meta.get("model", {}).items()})
+    nets = make_networks(model_cfg)
+    template = jax.eval_shape(nets.init, jax.random.PRNGKey(0))
+    params = load_pretrained(path, model_cfg, template)
+    return nets, jax.tree_util.tree_map(jnp.asarray, params), model_cfg
+
+
+def evaluate_bc(path, world: str, env_cfg, num_seeds: int = 20, episodes: int = 50) -> dict:
+    """A pre-trained policy on its own, with the paper's protocol (eval/protocol.py)."""
+    from envs.nav_env import make_env
+    from eval import protocol
+
+    policy, params, _ = load_bc_policy(path)
+    env = make_env(world, env_cfg)
+    return protocol.evaluate(env, policy, params, world, env_cfg.max_steps, env_cfg.dt,
+                             num_seeds=num_seeds, episodes=episodes)
+
+
+__all__ = ["PretrainConfig", "pretrain", "model_for_demos", "env_config_of", "make_policy",
+           "load_bc_policy", "evaluate_bc", "KINDS"]
