@@ -29,15 +29,17 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from envs.collision import footprint_circumradius
-from envs.occupancy import occupancy_grid
-from envs.reward import wrap_angle
 from gtrl_jax.configs import check
 from gtrl_jax.errors import GTRLError
+
+def _jax():
+    """(jax, jax.numpy), imported on first use: `gtrl --help` builds ExpertConfig's flags without jax."""
+    import jax
+    import jax.numpy as jnp
+    return jax, jnp
+
 
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 _BIG = 1e9
@@ -81,6 +83,9 @@ class ExpertConfig:
 
 def cell_costs(world, env_cfg, cfg: ExpertConfig):
     """Host-side (ny, nx) float32 traversal cost per cell and the grid it lives on."""
+    from envs.collision import footprint_circumradius
+    from envs.occupancy import occupancy_grid
+
     grid = occupancy_grid(world, cfg.resolution)
     c = grid.clearance
     turn = footprint_circumradius(env_cfg.footprint_length, env_cfg.footprint_width) + env_cfg.collision_margin
@@ -95,6 +100,7 @@ class Expert:
     """Scripted expert for one NavEnv. `field(goal)` per episode, then `action(field, pose, goal)`."""
 
     def __init__(self, env, cfg: ExpertConfig | None = None):
+        jax, jnp = _jax()
         cfg = cfg or ExpertConfig()
         if not isinstance(cfg, ExpertConfig):
             raise GTRLError(f"cfg must be an ExpertConfig, got {type(cfg).__name__}")
@@ -110,6 +116,7 @@ class Expert:
     # ------------------------------------------------------------------ planning
     def cell_of(self, xy):
         """(row, col) int32 of the cell containing xy (clipped to the grid)."""
+        jax, jnp = _jax()
         ny, nx = self.shape
         res = self.cfg.resolution
         col = jnp.clip(jnp.floor((xy[..., 0] - self.origin[0]) / res).astype(jnp.int32), 0, nx - 1)
@@ -117,11 +124,13 @@ class Expert:
         return row, col
 
     def cell_center(self, row, col):
+        jax, jnp = _jax()
         res = self.cfg.resolution
         return jnp.stack([self.origin[0] + (col + 0.5) * res, self.origin[1] + (row + 0.5) * res], -1)
 
     def field(self, goal_xy):
         """(ny, nx) cost-to-go (metres x cost) from every cell to the goal's cell."""
+        jax, jnp = _jax()
         ny, nx = self.shape
         res, cost = self.cfg.resolution, self.cost
         row, col = self.cell_of(jnp.asarray(goal_xy, jnp.float32))
@@ -152,6 +161,7 @@ class Expert:
 
     def carrot(self, field, pose, goal_xy):
         """Point `lookahead` metres down the field's steepest descent from the robot (or the goal)."""
+        jax, jnp = _jax()
         ny, nx = self.shape
         fpad = jnp.pad(field, 1, constant_values=_BIG)
         steps = max(1, int(round(self.cfg.lookahead / self.cfg.resolution)))
@@ -173,6 +183,9 @@ class Expert:
     # ------------------------------------------------------------------ control
     def nominal(self, field, pose, goal_xy):
         """Pure-pursuit (v, omega) towards the carrot."""
+        jax, jnp = _jax()
+        from envs.reward import wrap_angle
+
         env_cfg = self.env.config
         target = self.carrot(field, pose, goal_xy)
         d = target - pose[:2]
@@ -183,6 +196,7 @@ class Expert:
         return v, omega
 
     def _candidate_lattice(self):
+        jax, jnp = _jax()
         c = self.env.config
         vs = np.linspace(0.0, c.v_max, 5)
         ws = np.linspace(-c.omega_max, c.omega_max, 9)
@@ -191,6 +205,7 @@ class Expert:
 
     def predict(self, pose, v, omega):
         """(end pose, min footprint clearance over the substeps) of one env step, as NavEnv moves."""
+        jax, jnp = _jax()
         c = self.env.config
         h = c.dt / c.physics_substeps
 
@@ -208,6 +223,7 @@ class Expert:
 
     def command(self, field, pose, goal_xy):
         """Safe (v, omega): the nominal pure-pursuit command unless it comes too close to an obstacle."""
+        jax, jnp = _jax()
         pose = jnp.asarray(pose, jnp.float32)
         goal_xy = jnp.asarray(goal_xy, jnp.float32)
         v, omega = self.nominal(field, pose, goal_xy)
@@ -225,6 +241,7 @@ class Expert:
 
     def action(self, field, pose, goal_xy):
         """The expert's normalised action (2,) in [-1, 1]: the inverse of NavEnv.command."""
+        jax, jnp = _jax()
         c = self.env.config
         v, omega = self.command(field, pose, goal_xy)
         a = jnp.stack([2.0 * v / c.v_max - 1.0, omega / c.omega_max])
@@ -233,6 +250,7 @@ class Expert:
 
 def noisy_action(key, clean, noise_std):
     """DART: the executed action = clean + N(0, noise_std^2), clipped; record `clean` as the label."""
+    jax, jnp = _jax()
     return jnp.clip(clean + noise_std * jax.random.normal(key, clean.shape), -1.0, 1.0)
 
 
@@ -243,6 +261,7 @@ def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, r
     'path_length', 'return', and with record=True per-step (T, N, ...) 'frame' (newest frame,
     uint8), 'goal' (the goal state of that same observation), 'action' (clean expert label)
     and 'active' (the step belongs to the episode)."""
+    jax, jnp = _jax()
     env = env.unwrapped
     ch = env.config.channels
     start = jax.vmap(env.reset)(keys)
@@ -285,21 +304,29 @@ def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, r
 
 def _to_uint8(image):
     """Float images in [0, 1] -> uint8 (images already uint8 pass through)."""
+    jax, jnp = _jax()
     if image.dtype == jnp.uint8:
         return image
     return jnp.clip(jnp.round(image * 255.0), 0, 255).astype(jnp.uint8)
 
 
 def evaluate_expert(env, expert: Expert, world: str, num_seeds: int = 20, episodes: int = 50,
-                    batch: int = 250) -> dict:
-    """The expert on the fixed evaluation set of eval/protocol.py (same start/goal pairs)."""
+                    batch: int = 250, jit_options: dict | None = None) -> dict:
+    """The expert on the fixed evaluation set of eval/protocol.py (same start/goal pairs).
+
+    Episodes run `batch` at a time (the last batch is padded, so one compilation serves all)."""
+    jax, jnp = _jax()
     from eval import protocol
 
     keys = protocol.evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
-    run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps))
+    n = keys.shape[0]
+    batch = max(1, min(batch, n))
+    pad = -n % batch
+    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, axis=0)]) if pad else keys
+    run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps), **(jit_options or {}))
     parts = [jax.tree_util.tree_map(np.asarray, run(keys[i:i + batch]))
              for i in range(0, keys.shape[0], batch)]
-    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    out = {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
     rows = protocol.summarise(out, num_seeds, episodes, env.config.dt)
     return {"world": world, "num_seeds": num_seeds, "episodes_per_seed": episodes,
             "per_seed": rows, "summary": protocol.aggregate(rows)}

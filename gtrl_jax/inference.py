@@ -42,34 +42,56 @@ _ERF_BETA = (-1.45660718464996e-05, -2.13374055278905e-04, -1.68282697438203e-03
 
 
 def erf(x: np.ndarray) -> np.ndarray:
-    """Vectorised erf (float32 accuracy) without scipy; in-place Horner steps because this
-    runs on the first block's whole (tokens × mlp_dim) activation and dominates latency."""
+    """Vectorised erf (float32 accuracy) without scipy."""
     z = np.clip(np.asarray(x, np.float32), -4.0, 4.0)
     x2 = z * z
-    p = x2 * np.float32(_ERF_ALPHA[0])
-    p += np.float32(_ERF_ALPHA[1])
-    for a in _ERF_ALPHA[2:]:
-        p *= x2
-        p += np.float32(a)
-    q = x2 * np.float32(_ERF_BETA[0])
-    q += np.float32(_ERF_BETA[1])
-    for b in _ERF_BETA[2:]:
-        q *= x2
-        q += np.float32(b)
+    p = np.polyval(np.float32(_ERF_ALPHA), x2).astype(np.float32)
+    q = np.polyval(np.float32(_ERF_BETA), x2).astype(np.float32)
+    return z * p / q
+
+
+# GELU(x) = x Φ(x) = x (1/2 + erf(x/√2)/2). With z = x/√2 the rational erf(z) = z P(z²)/Q(z²)
+# becomes x·P'(x²)/Q(x²/2)… folded once: P'(t) = P(t/2)/(2√2), Q'(t) = Q(t/2), so
+# GELU(x) = x (1/2 + x P'(x²)/Q'(x²)) for |x| ≤ 4√2 and x·[x > 0] beyond (Φ is 0 or 1 there
+# in float32). Fewer passes over the (tokens × mlp_dim) activation, where latency is spent.
+_GELU_P = tuple(np.float32(a / 2.0 ** (len(_ERF_ALPHA) - 1 - i) / (2.0 * math.sqrt(2.0)))
+                for i, a in enumerate(_ERF_ALPHA))
+_GELU_Q = tuple(np.float32(b / 2.0 ** (len(_ERF_BETA) - 1 - i)) for i, b in enumerate(_ERF_BETA))
+_GELU_CLIP = np.float32(4.0 * math.sqrt(2.0))
+
+
+class _Scratch:
+    """Float32 work arrays per activation shape, reused across calls (fresh half-megabyte
+    arrays on every call cost page faults)."""
+
+    def __init__(self, count: int):
+        self.count, self.by_shape = count, {}
+
+    def get(self, shape):
+        if shape not in self.by_shape:
+            self.by_shape[shape] = [np.empty(shape, np.float32) for _ in range(self.count)]
+        return self.by_shape[shape]
+
+
+def _gelu(x, exact: bool, scratch: _Scratch | None = None):
+    """GELU of x (x may be overwritten); with `scratch` the exact variant allocates nothing."""
+    if not exact:
+        c = np.float32(math.sqrt(2.0 / math.pi))
+        return 0.5 * x * (1.0 + np.tanh(c * (x + np.float32(0.044715) * x * x * x)))
+    z, x2, p, q = (scratch or _Scratch(4)).get(x.shape)
+    np.clip(x, -_GELU_CLIP, _GELU_CLIP, out=z)
+    np.multiply(z, z, out=x2)
+    for acc, coeffs in ((p, _GELU_P), (q, _GELU_Q)):
+        np.multiply(x2, coeffs[0], out=acc)
+        for i, c in enumerate(coeffs[1:]):
+            acc += c
+            if i < len(coeffs) - 2:
+                acc *= x2
     p *= z
     p /= q
-    return p
-
-
-def _gelu(x, exact: bool):
-    if exact:
-        y = erf(x * np.float32(1.0 / math.sqrt(2.0)))
-        y += 1.0
-        y *= x
-        y *= 0.5
-        return y
-    c = np.float32(math.sqrt(2.0 / math.pi))
-    return 0.5 * x * (1.0 + np.tanh(c * (x + np.float32(0.044715) * x * x * x)))
+    p += np.float32(0.5)
+    np.multiply(x, p, out=x)
+    return x
 
 
 def _layer_norm(x, scale, bias, eps):
@@ -144,7 +166,9 @@ class _Params:
 
 
 class Policy:
-    """Deterministic actor: tanh(mean(obs)) and the env's (v, ω) mapping."""
+    """Deterministic actor: tanh(mean(obs)) and the env's (v, ω) mapping.
+
+    Reuses work buffers between calls (for speed), so one Policy serves one thread."""
 
     def __init__(self, meta: dict, arrays: dict):
         self.meta = meta
@@ -157,6 +181,7 @@ class Policy:
         self.gelu_exact = bool(model["gelu_exact"])
         self.v_max, self.omega_max = float(meta["v_max"]), float(meta["omega_max"])
         p = _Params(arrays)
+        self._scratch, self._hidden = _Scratch(4), _Scratch(1)
         if self.kind in ("got", "vit"):
             self._prepare_transformer(p, model)
         elif self.kind == "convnet":
@@ -238,8 +263,13 @@ class Policy:
         att = _softmax(q @ kv[0].transpose(0, 2, 1))                # (heads, Tq, T)
         mixed = (att @ kv[1]).transpose(1, 0, 2).reshape(hq.shape[0], -1)
         x = (x[:1] if first_only else x) + mixed @ blk["out"][0] + blk["out"][1]
-        h = _gelu(_layer_norm(x, *blk["ln2"], self.eps) @ blk["mlp_in"][0] + blk["mlp_in"][1],
-                  self.gelu_exact)
+        ln2 = _layer_norm(x, *blk["ln2"], self.eps)
+        # The (tokens × mlp_dim) activation goes into a reused buffer: a fresh one per call
+        # costs page faults comparable to the matmul itself.
+        w_in = blk["mlp_in"][0]
+        h = np.matmul(ln2, w_in, out=self._hidden.get((x.shape[0], w_in.shape[1]))[0])
+        h += blk["mlp_in"][1]
+        h = _gelu(h, self.gelu_exact, self._scratch)
         return x + h @ blk["mlp_out"][0] + blk["mlp_out"][1]
 
     def _encode_transformer(self, image, goal):

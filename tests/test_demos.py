@@ -1,8 +1,8 @@
 """Demonstration datasets: save/load round trip, stacks rebuilt exactly as the env stacks frames,
 goal/action aligned with their own observation (checked by replaying a collected episode in the
 env), and clear errors for missing, empty and corrupt datasets."""
+import dataclasses
 import functools
-import json
 import tempfile
 
 import jax
@@ -12,6 +12,7 @@ import pytest
 
 from gtrl_jax import demos
 from gtrl_jax.errors import GTRLError
+from train.loop import fast_compile_options
 
 SMALL_ENV = dict(image_width=16, image_height=12, max_steps=30, goal_min_distance=1.0,
                  goal_max_distance=3.0)
@@ -24,15 +25,15 @@ def tiny_demos_dir() -> str:
     from envs import make_env
     from envs.expert import Expert, ExpertConfig
     from train.commands.collect import collect
+    from train.loop import fast_compile_options
 
     env = make_env("open_room", **SMALL_ENV)
     frames, goal, action, start, stats = collect(env, Expert(env, ExpertConfig(resolution=0.2)),
                                                  "open_room", EPISODES, seed=SEED, batch=EPISODES,
-                                                 keep_failed=True)
+                                                 keep_failed=True, jit_options=fast_compile_options(True))
     out = tempfile.mkdtemp(prefix="gtrl-demos-") + "/demos"
     demos.save(out, frames, goal, action, start,
-               {"world": "open_room", "seed": SEED, "count": EPISODES, "env": dict(
-                   __import__("dataclasses").asdict(env.config)), "collection": stats})
+               {"world": "open_room", "seed": SEED, "count": EPISODES, "env": dataclasses.asdict(env.config), "collection": stats})
     return out
 
 
@@ -87,7 +88,7 @@ def test_collected_steps_align_with_their_own_observation():
     from envs import make_env
 
     env = make_env("open_room", **SMALL_ENV)
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    reset, step = jax.jit(env.reset), jax.jit(env.step, **fast_compile_options(True))
     # episode 0 of collect's first batch starts from this key (see train/commands/collect.py)
     key = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(SEED), 0), EPISODES)[0]
     state = reset(key)

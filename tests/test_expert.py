@@ -11,6 +11,7 @@ import pytest
 from envs import make_env
 from envs.expert import Expert, ExpertConfig, evaluate_expert, noisy_action
 from gtrl_jax.errors import GTRLError
+from train.loop import fast_compile_options
 
 SMALL_ENV = dict(image_width=16, image_height=12, max_steps=30, goal_min_distance=1.0,
                  goal_max_distance=3.0)
@@ -78,7 +79,8 @@ def test_noisy_action_keeps_range_and_changes_action():
 
 
 def test_expert_reaches_goals(env, expert):
-    res = evaluate_expert(env, expert, "open_room", num_seeds=2, episodes=6, batch=12)
+    res = evaluate_expert(env, expert, "open_room", num_seeds=2, episodes=6, batch=12,
+                          jit_options=fast_compile_options(True))
     assert res["summary"]["success"]["mean"] >= 11 / 12, res["per_seed"]
     assert res["summary"]["collision"]["mean"] == 0.0
 

@@ -182,3 +182,10 @@ def test_gtrl_export_bad_input(smoke_run, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, err
     assert not (tmp_path / "p.npz").exists()
+
+
+def test_gelu_matches_erf_definition():
+    x = np.linspace(-12, 12, 40001, dtype=np.float32)
+    ref = np.array([0.5 * v * (1 + math.erf(v / math.sqrt(2))) for v in x.astype(np.float64)])
+    got = inference._gelu(x.copy(), exact=True)
+    assert np.max(np.abs(got - ref) / np.maximum(1.0, np.abs(ref))) < 2e-6

@@ -15,8 +15,10 @@ from test_demos import tiny_demos_dir
 from train import checkpoint
 from train import config as tc
 from train import pretrain as pt
+from train.loop import fast_compile_options
 
 SMOKE_MODEL = tc.preset("smoke").model          # the tiny model of `gtrl train --preset smoke`
+FAST_COMPILE = fast_compile_options(True)
 FAST = pt.PretrainConfig(epochs=4, patience=3, batch_size=16)
 
 
@@ -86,7 +88,8 @@ def test_cil_baseline_trains_and_is_evaluated_as_a_policy(demos, tmp_path):
     s = pt.pretrain(demos, tiny_model("cil"), configs.replace(FAST, epochs=6), tmp_path / "cil",
                     kind="cil", log=lambda *_: None)
     assert s["best_val_rmse"] < s["untrained_val_rmse"] and s["policy"].endswith("cil.npz")
-    res = pt.evaluate_bc(tmp_path / "cil", "open_room", pt.env_config_of(demos), num_seeds=1, episodes=3)
+    res = pt.evaluate_bc(tmp_path / "cil", "open_room", pt.env_config_of(demos), num_seeds=1, episodes=3,
+                         jit_options=FAST_COMPILE)
     assert res["unfinished_episodes"] == 0 and len(res["per_seed"]) == 1
     rates = res["per_seed"][0]
     assert rates["success"] + rates["collision"] + rates["timeout"] == pytest.approx(1.0)
@@ -109,5 +112,6 @@ def test_bad_inputs_are_clear_errors(demos, tmp_path):
         pt.load_bc_policy(tmp_path / "nope.npz")
     with pytest.raises(GTRLError, match="val_fraction"):
         pt.PretrainConfig(val_fraction=1.0)
-    geometry = pt.model_for_demos(demos, "cil", {"dim": 8})
+    geometry = pt.model_for_demos(demos, "cil", {"dim": 8, "grid": (4, 4), "conv_channels": (4, 8),
+                                                  "conv_kernel": 3})
     assert (geometry.image_width, geometry.encoder, geometry.dim) == (16, "convnet", 8)

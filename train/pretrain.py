@@ -23,10 +23,7 @@ import math
 import os
 import pathlib
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-import optax
 
 from gtrl_jax import configs
 from gtrl_jax.configs import check
@@ -70,7 +67,6 @@ class PretrainConfig:
 
 def model_for_demos(demos, kind: str, model_overrides: dict | None = None) -> ModelConfig:
     """ModelConfig with the dataset's image geometry (conflicting --model.* flags are an error)."""
-    from envs.env_config import EnvConfig
     from train.config import with_image_geometry
 
     if kind not in KINDS:
@@ -80,7 +76,6 @@ def model_for_demos(demos, kind: str, model_overrides: dict | None = None) -> Mo
     if model_overrides.pop("encoder", encoder) != encoder:
         raise GTRLError(f"--model.encoder conflicts with --model {kind}; drop --model.encoder")
     env_cfg = env_config_of(demos)
-    assert isinstance(env_cfg, EnvConfig)
     base = configs.replace(ModelConfig(), **model_overrides, encoder=encoder)
     return with_image_geometry(env_cfg, base, model_overrides)
 
@@ -109,6 +104,8 @@ def make_policy(kind: str, model_cfg: ModelConfig):
 
 def _batch_obs(frames, stack_idx, goal, idx):
     """On-device observation dict of steps idx: stacks rebuilt from per-step frames."""
+    import jax.numpy as jnp
+
     f = frames[stack_idx[idx]]                       # (B, K, H, W, C), oldest first
     b, k, h, w, c = f.shape
     image = jnp.moveaxis(f, 1, 3).reshape(b, h, w, k * c)   # newest frame in the last C channels
@@ -118,6 +115,10 @@ def _batch_obs(frames, stack_idx, goal, idx):
 def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: str = "got",
              log=print) -> dict:
     """Train, write the outputs (see the module docstring) and return the summary dict."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
     from gtrl_jax import demos as demos_io
 
     if kind not in KINDS:
@@ -248,6 +249,9 @@ def load_bc_policy(path):
     """(policy object with deterministic_action, params, ModelConfig) from policy.npz or cil.npz."""
     import zipfile
 
+    import jax
+    import jax.numpy as jnp
+
     path = os.fspath(path)
     if os.path.isdir(path):
         found = [p for p in ("policy.npz", "cil.npz") if os.path.isfile(os.path.join(path, p))]
@@ -276,15 +280,18 @@ def load_bc_policy(path):
     return nets, jax.tree_util.tree_map(jnp.asarray, params), model_cfg
 
 
-def evaluate_bc(path, world: str, env_cfg, num_seeds: int = 20, episodes: int = 50) -> dict:
-    """A pre-trained policy on its own, with the paper's protocol (eval/protocol.py)."""
+def evaluate_bc(path, world: str, env_cfg, num_seeds: int = 20, episodes: int = 50,
+                jit_options: dict | None = None) -> dict:
+    """A pre-trained policy on its own, with the paper's protocol (eval/protocol.py).
+
+    jit_options go to jax.jit (e.g. train.loop.fast_compile_options(True) for tiny CPU runs)."""
     from envs.nav_env import make_env
     from eval import protocol
 
     policy, params, _ = load_bc_policy(path)
     env = make_env(world, env_cfg)
     return protocol.evaluate(env, policy, params, world, env_cfg.max_steps, env_cfg.dt,
-                             num_seeds=num_seeds, episodes=episodes)
+                             num_seeds=num_seeds, episodes=episodes, jit_options=jit_options)
 
 
 __all__ = ["PretrainConfig", "pretrain", "model_for_demos", "env_config_of", "make_policy",

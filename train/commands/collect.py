@@ -39,7 +39,8 @@ def add_arguments(parser) -> None:
 
 
 def collect(env, expert, world_name: str, episodes: int, seed: int = 0, noise: float = 0.0,
-            batch: int = 50, keep_failed: bool = False, max_attempts: int | None = None):
+            batch: int = 50, keep_failed: bool = False, max_attempts: int | None = None,
+            jit_options: dict | None = None):
     """Run the expert until `episodes` are kept. Returns (frames, goal, action, episode_start, stats)."""
     import jax
     import numpy as np
@@ -54,7 +55,8 @@ def collect(env, expert, world_name: str, episodes: int, seed: int = 0, noise: f
         raise GTRLError(f"--noise must be >= 0, got {noise}")
     batch = min(batch, episodes)
     max_attempts = max_attempts or 4 * episodes + batch
-    run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps, noise, record=True))
+    run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps, noise, record=True),
+                  **(jit_options or {}))
     base = jax.random.PRNGKey(seed)
     frames, goals, actions, lengths = [], [], [], []
     attempts, outcomes, i = 0, [], 0
