@@ -261,45 +261,27 @@ def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, r
     'path_length', 'return', and with record=True per-step (T, N, ...) 'frame' (newest frame,
     uint8), 'goal' (the goal state of that same observation), 'action' (clean expert label)
     and 'active' (the step belongs to the episode)."""
-    jax, jnp = _jax()
+    jax, _ = _jax()
+    from envs.rollout import run_episodes
+
     env = env.unwrapped
     ch = env.config.channels
-    start = jax.vmap(env.reset)(keys)
-    fields = jax.vmap(expert.field)(start.info["goal_xy"])
+
+    fields = jax.vmap(expert.field)(jax.vmap(env.reset)(keys).info["goal_xy"])
     noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
 
-    def step(carry, t):
-        state, active, ret, length, path, outcome = carry
+    def policy(state, t):
         clean = jax.vmap(expert.action)(fields, state.info["pose"], state.info["goal_xy"])
+        if noise_std <= 0:
+            return clean, clean
         k = jax.vmap(lambda kk: jax.random.fold_in(kk, t))(noise_keys)
-        act = jax.vmap(lambda kk, a: noisy_action(kk, a, noise_std))(k, clean) if noise_std > 0 else clean
-        nxt = jax.vmap(env.step)(state, act)
-        done = (nxt.done > 0) & active
-        moved = jnp.linalg.norm(nxt.info["pose"][:, :2] - state.info["pose"][:, :2], axis=-1)
-        ret = ret + jnp.where(active, nxt.reward, 0.0)
-        path = path + jnp.where(active, moved, 0.0)
-        length = length + active.astype(jnp.int32)
-        code = jnp.where(nxt.info["success"] > 0, 1, jnp.where(nxt.info["collision"] > 0, 2, 3))
-        outcome = jnp.where(done, code, outcome)
-        out = None
-        if record:
-            frame = state.obs["image"][..., -ch:]
-            out = {"frame": _to_uint8(frame), "goal": state.obs["goal"], "action": clean,
-                   "active": active}
-        state = jax.tree_util.tree_map(
-            lambda n, s: jnp.where(active.reshape(active.shape + (1,) * (n.ndim - 1)), n, s), nxt, state)
-        return (state, active & ~done, ret, length, path, outcome), out
+        return jax.vmap(lambda kk, a: noisy_action(kk, a, noise_std))(k, clean), clean
 
-    n = keys.shape[0]
-    zeros = jnp.zeros((n,), jnp.float32)
-    carry = (start, jnp.ones((n,), bool), zeros, jnp.zeros((n,), jnp.int32), zeros,
-             jnp.zeros((n,), jnp.int32))
-    (_, _, ret, length, path, outcome), per_step = jax.lax.scan(step, carry, jnp.arange(max_steps))
-    result = {"outcome": outcome, "steps": length, "path_length": path, "return": ret,
-              "start_pose": start.info["pose"], "goal_xy": start.info["goal_xy"]}
-    if record:
-        result.update(per_step)
-    return result
+    def record_step(state, clean):
+        return {"frame": _to_uint8(state.obs["image"][..., -ch:]), "goal": state.obs["goal"],
+                "action": clean}
+
+    return run_episodes(env, keys, max_steps, policy, record_step if record else None)
 
 
 def _to_uint8(image):

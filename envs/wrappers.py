@@ -44,18 +44,31 @@ class AutoReset(Wrapper):
     `jax.vmap(AutoReset(env).step)` or `VmapWrapper(AutoReset(env), batch_size)`."""
 
     def step(self, state: State, action) -> State:
-        env = self.env.unwrapped
-        tr = env.transition(state, action)
-        start, goal = env.sampler.sample(tr.key_reset)
-        done = tr.done > 0
-        pose = jnp.where(done, start, tr.pose)
-        goal = jnp.where(done, goal, state.info["goal_xy"])
-        data = env.data_at(start, tr.data, where=done)
-        obs = env.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=done)
-        steps = jnp.where(done, 0, tr.steps)
-        prev_dist = jnp.where(done, jnp.linalg.norm(goal - start[:2]), tr.dist)
-        prev_omega = jnp.where(done, 0.0, tr.omega)
-        return env.pack(state, tr, obs, data, pose, goal, steps, prev_dist, prev_omega)
+        return autoreset_step(self.env, state, action)[0]
+
+
+def autoreset_step(env, state: State, action):
+    """AutoReset's step, also returning (transition, what the final observation needs).
+
+    One render per step: where the step ended an episode the returned state already holds the
+    new episode's first observation. The third value holds the ended episode's final pose,
+    goal, physics data and noise key, so a trainer can render its true last frame
+    (train/loop.py does, for time-outs, whose TD target bootstraps from it)."""
+    base = env.unwrapped
+    tr = base.transition(state, action)
+    start, goal = base.sampler.sample(tr.key_reset)
+    done = tr.done > 0
+    pose = jnp.where(done, start, tr.pose)
+    goal = jnp.where(done, goal, state.info["goal_xy"])
+    data = base.data_at(start, tr.data, where=done)
+    obs = base.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=done)
+    steps = jnp.where(done, 0, tr.steps)
+    prev_dist = jnp.where(done, jnp.linalg.norm(goal - start[:2]), tr.dist)
+    prev_omega = jnp.where(done, 0.0, tr.omega)
+    new = base.pack(state, tr, obs, data, pose, goal, steps, prev_dist, prev_omega)
+    final = {"key": tr.key_noise, "pose": tr.pose, "goal_xy": state.info["goal_xy"],
+             "data": tr.data, "prev_image": state.obs["image"]}
+    return new, tr, final
 
 
 class VmapWrapper(Wrapper):

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.rollout import run_episodes
 from gtrl_jax.configs import check
 
 EVAL_SEED_BASE = 1_000_003    # keeps evaluation keys away from training seeds 0, 1, 2, ...
@@ -44,32 +45,8 @@ def evaluation_keys(world: str, num_seeds: int, episodes: int) -> jax.Array:
 
 def rollout(env, nets, params, keys, max_steps: int):
     """Run one deterministic episode per key (flat (N, 2) keys); returns per-episode arrays."""
-    start = jax.vmap(env.reset)(keys)
-
-    def step(carry, _):
-        state, active, ret, length, path, outcome = carry
-        action = nets.deterministic_action(params, state.obs)
-        nxt = jax.vmap(env.step)(state, action)
-        done = (nxt.done > 0) & active
-        moved = jnp.linalg.norm(nxt.info["pose"][:, :2] - state.info["pose"][:, :2], axis=-1)
-        ret = ret + jnp.where(active, nxt.reward, 0.0)
-        path = path + jnp.where(active, moved, 0.0)
-        length = length + active.astype(jnp.int32)
-        code = jnp.where(nxt.info["success"] > 0, 1, jnp.where(nxt.info["collision"] > 0, 2, 3))
-        outcome = jnp.where(done, code, outcome)
-        # Keep the finished env's last state so nothing past its end is ever counted.
-        state = jax.tree_util.tree_map(
-            lambda n, s: jnp.where(active.reshape(active.shape + (1,) * (n.ndim - 1)), n, s),
-            nxt, state)
-        return (state, active & ~done, ret, length, path, outcome), None
-
-    n = keys.shape[0]
-    zeros = jnp.zeros((n,), jnp.float32)
-    carry = (start, jnp.ones((n,), bool), zeros, jnp.zeros((n,), jnp.int32), zeros,
-             jnp.zeros((n,), jnp.int32))
-    (_, active, ret, length, path, outcome), _ = jax.lax.scan(step, carry, None, length=max_steps)
-    return {"return": ret, "steps": length, "path_length": path, "outcome": outcome,
-            "unfinished": active, "start_pose": start.info["pose"], "goal_xy": start.info["goal_xy"]}
+    return run_episodes(env, keys, max_steps,
+                        lambda state, t: (nets.deterministic_action(params, state.obs), None))
 
 
 _RUNNERS: dict = {}

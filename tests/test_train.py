@@ -182,16 +182,15 @@ class _JittedPieces:
         return self
 
 
-def test_autoreset_step_matches_env_wrapper_and_final_obs_is_true_next_obs():
+def test_autoreset_final_obs_is_true_next_obs():
     from envs.nav_env import NavEnv
-    from envs.wrappers import AutoReset
+    from envs.wrappers import autoreset_step
     env = _JittedPieces(loop.get_program(SMOKE).env)
     state = NavEnv.reset(env, jax.random.PRNGKey(3))
     state = state.replace(info={**state.info, "steps": jnp.int32(SMOKE.env.max_steps - 1)})
     action = jnp.array([-1.0, 0.3])          # v = 0: no goal, no collision -> a time-out
-    ours, tr, final = loop.autoreset_step(env, state, action)
+    ours, tr, final = autoreset_step(env, state, action)
     assert float(tr.truncation) == 1.0 and float(tr.done) == 1.0
-    jax.tree_util.tree_map(np.testing.assert_array_equal, ours, AutoReset(env).step(state, action))
     plain = NavEnv.step(env, state, action)      # no reset: the true next observation
     jax.tree_util.tree_map(np.testing.assert_array_equal, loop.final_observation(env, final),
                            plain.obs)

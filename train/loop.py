@@ -34,6 +34,7 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from envs.wrappers import autoreset_step
 from gtrl_jax import replay as rb
 from gtrl_jax import sac
 from gtrl_jax.configs import check
@@ -58,32 +59,6 @@ class TrainState:
     stats: EpisodeStats
     key: jax.Array
     env_steps: jax.Array  # int32, env steps of this agent (all its envs)
-
-
-def autoreset_step(env, state, action):
-    """`envs.wrappers.AutoReset.step` that also returns what the final observation needs.
-
-    Same arithmetic as AutoReset (tests/test_train.py checks it): one render per step, and
-    where the step ended an episode the returned state already holds the new episode's first
-    observation. The second return value holds the ended episode's final pose, goal, physics
-    data and noise key, so `final_observation` can render its last frame — needed only for
-    time-outs, whose TD target bootstraps from it.
-    """
-    base = env.unwrapped
-    tr = base.transition(state, action)
-    start, goal = base.sampler.sample(tr.key_reset)
-    done = tr.done > 0
-    pose = jnp.where(done, start, tr.pose)
-    goal = jnp.where(done, goal, state.info["goal_xy"])
-    data = base.data_at(start, tr.data, where=done)
-    obs = base.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=done)
-    steps = jnp.where(done, 0, tr.steps)
-    prev_dist = jnp.where(done, jnp.linalg.norm(goal - start[:2]), tr.dist)
-    prev_omega = jnp.where(done, 0.0, tr.omega)
-    new = base.pack(state, tr, obs, data, pose, goal, steps, prev_dist, prev_omega)
-    final = {"key": tr.key_noise, "pose": tr.pose, "goal_xy": state.info["goal_xy"],
-             "data": tr.data, "prev_image": state.obs["image"]}
-    return new, tr, final
 
 
 def final_observation(env, final):
