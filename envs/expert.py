@@ -267,7 +267,8 @@ def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, r
     env = env.unwrapped
     ch = env.config.channels
 
-    fields = jax.vmap(expert.field)(jax.vmap(env.reset)(keys).info["goal_xy"])
+    start = jax.vmap(env.reset)(keys)
+    fields = jax.vmap(expert.field)(start.info["goal_xy"])
     noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
 
     def policy(state, t):
@@ -281,7 +282,7 @@ def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, r
         return {"frame": _to_uint8(state.obs["image"][..., -ch:]), "goal": state.obs["goal"],
                 "action": clean}
 
-    return run_episodes(env, keys, max_steps, policy, record_step if record else None)
+    return run_episodes(env, keys, max_steps, policy, record_step if record else None, start)
 
 
 def _to_uint8(image):

@@ -9,13 +9,15 @@ import jax.numpy as jnp
 SUCCESS, COLLISION, TIMEOUT = 1, 2, 3
 
 
-def run_episodes(env, keys, max_steps: int, policy, record=None) -> dict:
+def run_episodes(env, keys, max_steps: int, policy, record=None, start=None) -> dict:
     """Episodes from `jax.vmap(env.reset)(keys)`; `policy(state, t) -> (action (N, A), aux)`
     acts on the batched state; `record(state, aux)`, if given, returns a per-step pytree that
     comes back stacked (T, N, ...) under the result. A finished env keeps its last state, so
     nothing past an episode's end is ever counted. Returns per-episode 'return', 'steps',
-    'path_length', 'outcome', 'unfinished', 'start_pose', 'goal_xy' (+ the recorded arrays)."""
-    start = jax.vmap(env.reset)(keys)
+    'path_length', 'outcome', 'unfinished', 'start_pose', 'goal_xy' (+ the recorded arrays).
+    `start`: the already computed `jax.vmap(env.reset)(keys)`, for callers that need it first."""
+    if start is None:
+        start = jax.vmap(env.reset)(keys)
 
     def step(carry, t):
         state, active, ret, length, path, outcome = carry
