@@ -7,12 +7,16 @@
 
 Imports numpy and the standard library only (a robot copies this file, or installs the
 project without extras). The forward pass is the Flax actor's (gtrl_jax/encoders.py,
-gtrl_jax/networks.py) in float32, read top to bottom, with three exact shortcuts:
+gtrl_jax/networks.py) in float32, read top to bottom, with exact shortcuts (same function,
+different float rounding):
 - 1/255 is folded into the first layer's weights (patch embedding / first conv);
 - 1/sqrt(head_dim) is folded into the query weights;
+- every LayerNorm's scale and bias are folded into the layer after it (a trailing 1 column
+  carries the bias), and GELU's ½ into the MLP's output weights;
 - the actor reads only the goal token (index 0) of the last block, so the last block
   computes keys/values for every token but the query, attention row, output projection
   and MLP of token 0 alone (GoT and class-token ViT; mean-pool ViT needs all rows).
+The erf GELU is evaluated as x·½(1 + tanh(x·P(|x|))) (|error| < 1e-6, see _GELU_ERF_P).
 """
 from __future__ import annotations
 
@@ -27,82 +31,93 @@ FORMAT = "gtrl-policy"
 FORMAT_VERSION = 1
 META_KEY = "__meta__"
 
-__all__ = ["load", "Policy", "FORMAT", "FORMAT_VERSION", "META_KEY", "erf", "sincos_posemb", "command"]
+__all__ = ["load", "Policy", "FORMAT", "FORMAT_VERSION", "META_KEY", "gelu", "sincos_posemb", "command"]
 
 
 # --- numerics -------------------------------------------------------------------------
 
-# Rational approximation of erf on [-4, 4] used by Eigen/XLA for float32 (|error| < 5e-7 evaluated in float32;
-# erf(±4) = ±1 in float32), so the numpy GELU matches jax.nn.gelu(approximate=False).
-_ERF_ALPHA = (-2.72614225801306e-10, 2.77068142495902e-08, -2.10102402082508e-06,
-              -5.69250639462346e-05, -7.34990630326855e-04, -2.95459980854025e-03,
-              -1.60960333262415e-02)
-_ERF_BETA = (-1.45660718464996e-05, -2.13374055278905e-04, -1.68282697438203e-03,
-             -7.37332916720468e-03, -1.42647390514189e-02)
-
-
-def erf(x: np.ndarray) -> np.ndarray:
-    """Vectorised erf (float32 accuracy) without scipy."""
-    z = np.clip(np.asarray(x, np.float32), -4.0, 4.0)
-    x2 = z * z
-    p = np.polyval(np.float32(_ERF_ALPHA), x2).astype(np.float32)
-    q = np.polyval(np.float32(_ERF_BETA), x2).astype(np.float32)
-    return z * p / q
-
-
-# GELU(x) = x Φ(x) = x (1/2 + erf(x/√2)/2). With z = x/√2 the rational erf(z) = z P(z²)/Q(z²)
-# becomes x·P'(x²)/Q(x²/2)… folded once: P'(t) = P(t/2)/(2√2), Q'(t) = Q(t/2), so
-# GELU(x) = x (1/2 + x P'(x²)/Q'(x²)) for |x| ≤ 4√2 and x·[x > 0] beyond (Φ is 0 or 1 there
-# in float32). Fewer passes over the (tokens × mlp_dim) activation, where latency is spent.
-_GELU_P = tuple(np.float32(a / 2.0 ** (len(_ERF_ALPHA) - 1 - i) / (2.0 * math.sqrt(2.0)))
-                for i, a in enumerate(_ERF_ALPHA))
-_GELU_Q = tuple(np.float32(b / 2.0 ** (len(_ERF_BETA) - 1 - i)) for i, b in enumerate(_ERF_BETA))
-_GELU_CLIP = np.float32(4.0 * math.sqrt(2.0))
+# Exact (erf) GELU as x·½(1 + tanh(x·P(|x|))) with P of degree 6, a weighted minimax fit of
+# atanh(erf(x/√2))/x: |error| < 1e-6 against the float64 erf GELU over all float32 inputs
+# (XLA's own float32 erf GELU is 1.3e-6 off), in 17 passes over the (tokens × mlp_dim)
+# activation where a rational erf needs 26 — that activation is where latency is spent.
+# atanh∘erf grows like x·|x|, so a polynomial in |x| (not x²) converges fast.
+_GELU_ERF_P = tuple(np.float32(c) for c in (
+    7.97789182e-01, 5.09339746e-04, 3.54456585e-02, 5.26481114e-04, 8.84456989e-05,
+    -2.61075588e-04, 3.40166104e-05))
+# The tanh-approximate GELU (jax.nn.gelu(approximate=True)): tanh(√(2/π)(x + 0.044715 x³)).
+_GELU_TANH = (np.float32(math.sqrt(2.0 / math.pi)), np.float32(0.044715 * math.sqrt(2.0 / math.pi)))
 
 
 class _Scratch:
     """Float32 work arrays per activation shape, reused across calls (fresh half-megabyte
     arrays on every call cost page faults)."""
 
-    def __init__(self, count: int):
-        self.count, self.by_shape = count, {}
+    def __init__(self, count: int, fill_last_column: float | None = None):
+        self.count, self.fill, self.by_shape = count, fill_last_column, {}
 
     def get(self, shape):
         if shape not in self.by_shape:
-            self.by_shape[shape] = [np.empty(shape, np.float32) for _ in range(self.count)]
+            arrays = [np.empty(shape, np.float32) for _ in range(self.count)]
+            if self.fill is not None:
+                for a in arrays:
+                    a[..., -1] = self.fill
+            self.by_shape[shape] = arrays
         return self.by_shape[shape]
 
 
-def _gelu(x, exact: bool, scratch: _Scratch | None = None):
-    """GELU of x (x may be overwritten); with `scratch` the exact variant allocates nothing."""
-    if not exact:
-        c = np.float32(math.sqrt(2.0 / math.pi))
-        return 0.5 * x * (1.0 + np.tanh(c * (x + np.float32(0.044715) * x * x * x)))
-    z, x2, p, q = (scratch or _Scratch(4)).get(x.shape)
-    np.clip(x, -_GELU_CLIP, _GELU_CLIP, out=z)
-    np.multiply(z, z, out=x2)
-    for acc, coeffs in ((p, _GELU_P), (q, _GELU_Q)):
-        np.multiply(x2, coeffs[0], out=acc)
-        for i, c in enumerate(coeffs[1:]):
-            acc += c
-            if i < len(coeffs) - 2:
-                acc *= x2
-    p *= z
-    p /= q
-    p += np.float32(0.5)
-    np.multiply(x, p, out=x)
+def _gelu_twice(x, exact: bool, scratch: _Scratch):
+    """2·GELU(x) in place (the runtime folds the ½ into the next layer's weights)."""
+    u, p = scratch.get(x.shape)[:2]
+    if exact:
+        np.abs(x, out=u)
+        np.multiply(u, _GELU_ERF_P[-1], out=p)
+        for c in _GELU_ERF_P[-2:0:-1]:
+            p += c
+            p *= u
+        p += _GELU_ERF_P[0]
+    else:
+        np.multiply(x, x, out=p)
+        p *= _GELU_TANH[1]
+        p += _GELU_TANH[0]
+    p *= x
+    np.tanh(p, out=p)
+    p += np.float32(1.0)
+    x *= p
     return x
 
 
-def _layer_norm(x, scale, bias, eps):
-    xc = x - x.mean(axis=-1, keepdims=True)
-    var = (xc * xc).mean(axis=-1, keepdims=True)
-    return xc / np.sqrt(var + np.float32(eps)) * scale + bias
+def gelu(x, exact: bool = True) -> np.ndarray:
+    """GELU of float32 x (a new array): erf form if `exact`, else the tanh approximation."""
+    y = np.array(x, dtype=np.float32)
+    return _gelu_twice(y, exact, _Scratch(2)) * np.float32(0.5)
 
 
-def _softmax(x):
-    e = np.exp(x - x.max(axis=-1, keepdims=True))
-    return e / e.sum(axis=-1, keepdims=True)
+def _normalize(x, eps, out=None):
+    """(x - mean) / sqrt(var + eps) over the last axis: a LayerNorm whose scale and bias are
+    folded into the next layer (written into out[..., :-1] when given). The means are
+    matrix-vector products: numpy's reductions over a short last axis are slower."""
+    mean_vec = np.full(x.shape[-1], 1.0 / x.shape[-1], np.float32)
+    xc = x - (x @ mean_vec)[..., None]
+    std = np.sqrt((xc * xc) @ mean_vec + np.float32(eps))
+    if out is None:
+        return xc / std[..., None]
+    np.divide(xc, std[..., None], out=out[..., :-1])
+    return out
+
+
+def _fold_norm(scale, bias, kernel, kernel_bias=None):
+    """Weights acting on normalize(x) with a trailing 1 column: LayerNorm(x) @ kernel + b
+    = [normalize(x), 1] @ [[scale ⊙ kernel], [bias @ kernel + b]] (exact algebra)."""
+    b = bias @ kernel + (0.0 if kernel_bias is None else kernel_bias)
+    return np.concatenate([scale[:, None] * kernel, b[None]]).astype(np.float32)
+
+
+def _softmax_(x, axis):
+    """Softmax along `axis`, in place."""
+    x -= x.max(axis=axis, keepdims=True)
+    np.exp(x, out=x)
+    x /= x.sum(axis=axis, keepdims=True)
+    return x
 
 
 def sincos_posemb(rows: int, cols: int, dim: int, temperature: float = 10000.0) -> np.ndarray:
@@ -181,15 +196,16 @@ class Policy:
         self.gelu_exact = bool(model["gelu_exact"])
         self.v_max, self.omega_max = float(meta["v_max"]), float(meta["omega_max"])
         p = _Params(arrays)
-        self._scratch, self._hidden = _Scratch(4), _Scratch(1)
+        self._scratch, self._hidden = _Scratch(2), _Scratch(1)
+        self._normed = _Scratch(1, fill_last_column=1.0)  # [normalize(x), 1] inputs
+        self.actor_hidden = [(p(f"actor/hidden_{i}/kernel"), p(f"actor/hidden_{i}/bias"))
+                             for i in range(len(model["actor_hidden"]))]
         if self.kind in ("got", "vit"):
             self._prepare_transformer(p, model)
         elif self.kind == "convnet":
             self._prepare_convnet(p, model)
         else:
             raise ValueError(f"unknown encoder {self.kind!r} in policy export")
-        self.actor_hidden = [(p(f"actor/hidden_{i}/kernel"), p(f"actor/hidden_{i}/bias"))
-                             for i in range(len(model["actor_hidden"]))]
         self.mean_w, self.mean_b = p("actor/mean/kernel"), p("actor/mean/bias")
 
     # -- preparation: fold constants once ---------------------------------------------
@@ -214,14 +230,23 @@ class Policy:
         for i in range(model["blocks"]):
             b = f"encoder/block_{i}/"
             qkv = p(b + "qkv/kernel")
+            qkv = np.concatenate([qkv[:, :inner] * scale, qkv[:, inner:]], axis=1)
+            ln1, ln2 = (p(b + "ln1/scale"), p(b + "ln1/bias")), (p(b + "ln2/scale"), p(b + "ln2/bias"))
             self.blocks.append(dict(
-                ln1=(p(b + "ln1/scale"), p(b + "ln1/bias")),
-                wq=qkv[:, :inner] * scale, wkv=qkv[:, inner:],
+                qkv_t=np.ascontiguousarray(_fold_norm(*ln1, qkv).T),  # (3·inner, D+1)
                 out=(p(b + "out/kernel"), p(b + "out/bias")),
-                ln2=(p(b + "ln2/scale"), p(b + "ln2/bias")),
-                mlp_in=(p(b + "mlp_in/kernel"), p(b + "mlp_in/bias")),
-                mlp_out=(p(b + "mlp_out/kernel"), p(b + "mlp_out/bias"))))
-        self.ln_out = (p("encoder/ln_out/scale"), p("encoder/ln_out/bias"))
+                mlp_in=_fold_norm(*ln2, p(b + "mlp_in/kernel"), p(b + "mlp_in/bias")),
+                # ½ of GELU folded in: the block computes 2·GELU (_gelu_twice).
+                mlp_out=(p(b + "mlp_out/kernel") * np.float32(0.5), p(b + "mlp_out/bias"))))
+        self._fold_ln_out(p, dim)
+
+    def _fold_ln_out(self, p, dim):
+        """ln_out's scale/bias into the actor's first layer (its first `dim` input rows)."""
+        scale, bias = p("encoder/ln_out/scale"), p("encoder/ln_out/bias")
+        w, b = self.actor_hidden[0]
+        w_img = w[:dim]
+        self.actor_hidden[0] = (np.concatenate([scale[:, None] * w_img, w[dim:]]).astype(np.float32),
+                                (b + bias @ w_img).astype(np.float32))
 
     def _prepare_convnet(self, p, model):
         self.conv_stride, k = model["conv_stride"], model["conv_kernel"]
@@ -255,21 +280,28 @@ class Policy:
         return x.reshape(self.rows * self.cols, ph * pw * self.in_channels).astype(np.float32)
 
     def _block(self, x, blk, first_only: bool):
-        h = _layer_norm(x, *blk["ln1"], self.eps)
-        t = x.shape[0]
-        hq = h[:1] if first_only else h
-        q = (hq @ blk["wq"]).reshape(hq.shape[0], self.heads, self.head_dim).transpose(1, 0, 2)
-        kv = (h @ blk["wkv"]).reshape(t, 2, self.heads, self.head_dim).transpose(1, 2, 0, 3)
-        att = _softmax(q @ kv[0].transpose(0, 2, 1))                # (heads, Tq, T)
-        mixed = (att @ kv[1]).transpose(1, 0, 2).reshape(hq.shape[0], -1)
-        x = (x[:1] if first_only else x) + mixed @ blk["out"][0] + blk["out"][1]
-        ln2 = _layer_norm(x, *blk["ln2"], self.eps)
+        t, (heads, hd) = x.shape[0], (self.heads, self.head_dim)
+        inner = heads * hd
+        n = _normalize(x, self.eps, self._normed.get((t, x.shape[1] + 1))[0])
+        # Projections computed transposed, (q|k|v, head, head_dim, token): every attention
+        # product below then multiplies contiguous (or transposed-contiguous) matrices and
+        # the softmax reduces over a leading axis — both faster in numpy than the
+        # token-major layout with its transposes.
+        if first_only:  # keys/values of every token, the query of token 0 only
+            q = (blk["qkv_t"][:inner] @ n[0]).reshape(heads, hd, 1)
+            k, v = (blk["qkv_t"][inner:] @ n.T).reshape(2, heads, hd, t)
+        else:
+            q, k, v = (blk["qkv_t"] @ n.T).reshape(3, heads, hd, t)
+        tq = q.shape[2]
+        att = _softmax_(k.transpose(0, 2, 1) @ q, axis=1)           # (heads, keys, queries)
+        mixed = (v @ att).reshape(inner, tq)                         # (heads·head_dim, queries)
+        x = (x[:1] if first_only else x) + mixed.T @ blk["out"][0] + blk["out"][1]
+        n = _normalize(x, self.eps, self._normed.get((tq, x.shape[1] + 1))[0])
         # The (tokens × mlp_dim) activation goes into a reused buffer: a fresh one per call
         # costs page faults comparable to the matmul itself.
-        w_in = blk["mlp_in"][0]
-        h = np.matmul(ln2, w_in, out=self._hidden.get((x.shape[0], w_in.shape[1]))[0])
-        h += blk["mlp_in"][1]
-        h = _gelu(h, self.gelu_exact, self._scratch)
+        w_in = blk["mlp_in"]
+        h = np.matmul(n, w_in, out=self._hidden.get((tq, w_in.shape[1]))[0])
+        h = _gelu_twice(h, self.gelu_exact, self._scratch)
         return x + h @ blk["mlp_out"][0] + blk["mlp_out"][1]
 
     def _encode_transformer(self, image, goal):
@@ -286,8 +318,7 @@ class Policy:
         last = len(self.blocks) - 1
         for i, blk in enumerate(self.blocks):
             x = self._block(x, blk, first_only=(i == last and self.pool != "mean"))
-        readout = x.mean(axis=0) if self.pool == "mean" else x[0]
-        latent = _layer_norm(readout, *self.ln_out, self.eps)
+        latent = _normalize(x.mean(axis=0) if self.pool == "mean" else x[0], self.eps)
         if self.kind == "vit":
             latent = np.concatenate([latent, goal @ self.goal_w + self.goal_b])
         return latent

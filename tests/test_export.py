@@ -66,12 +66,6 @@ def test_meta_round_trip(exported):
     assert meta["goal_lambda"] == 15.0 and meta["source"] == "test"
 
 
-def test_erf_matches_math_erf():
-    x = np.linspace(-6, 6, 20001, dtype=np.float32)
-    ref = np.array([math.erf(float(v)) for v in x])
-    assert np.max(np.abs(inference.erf(x) - ref)) < 1e-6  # a few float32 ulps
-
-
 def test_bad_inputs_are_value_errors(exported, tmp_path):
     cfg, params, path = exported
     policy = inference.load(path)
@@ -187,5 +181,7 @@ def test_gtrl_export_bad_input(smoke_run, tmp_path, capsys):
 def test_gelu_matches_erf_definition():
     x = np.linspace(-12, 12, 40001, dtype=np.float32)
     ref = np.array([0.5 * v * (1 + math.erf(v / math.sqrt(2))) for v in x.astype(np.float64)])
-    got = inference._gelu(x.copy(), exact=True)
-    assert np.max(np.abs(got - ref) / np.maximum(1.0, np.abs(ref))) < 2e-6
+    got = inference.gelu(x, exact=True)
+    assert np.max(np.abs(got - ref) / np.maximum(1.0, np.abs(ref))) < 1e-6
+    tanh_ref = 0.5 * x * (1 + np.tanh(math.sqrt(2 / math.pi) * (x + 0.044715 * x.astype(np.float64) ** 3)))
+    assert np.max(np.abs(inference.gelu(x, exact=False) - tanh_ref)) < 1e-5
