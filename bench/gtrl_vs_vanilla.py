@@ -105,7 +105,10 @@ def main() -> int:
     res["bc"] = phase("bc", lambda: pt.evaluate_bc(policy, args.world, base.env, es, ep)["summary"]
                       if policy.is_file() else None)
     runs = {"gtrl": out / "runs" / "gtrl", "vanilla": out / "runs" / "vanilla"}
-    res["gtrl_train"] = phase("gtrl", lambda: train(base, runs["gtrl"], init_path=policy, preset=args.preset)
+    # As `gtrl train --init`: no uniform-random warm-up, the pre-trained policy acts from step 0.
+    gtrl_cfg = dataclasses.replace(base, random_steps=0)
+    res["gtrl_train"] = phase("gtrl", lambda: train(gtrl_cfg, runs["gtrl"], init_path=policy,
+                                                    preset=args.preset)
                               if policy.is_file() else None)
     res["vanilla_train"] = phase("vanilla", lambda: train(base, runs["vanilla"], preset=args.preset))
 

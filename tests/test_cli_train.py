@@ -101,3 +101,19 @@ def test_help_lists_nested_flags():
     for flag in ("--preset", "--seeds", "--resume", "--init", "--env.image-width",
                  "--model.blocks", "--model.critic-layout", "--updates-per-step"):
         assert flag in text
+
+
+def test_init_drops_random_warmup_unless_asked(tmp_path, capsys):
+    from train.commands import train as train_cmd
+    init = tmp_path / "policy.npz"
+    init.write_bytes(b"x")                     # resolve() only checks that the file exists
+    parser = cli.build_parser()
+    base = ["train", "--preset", "demo", "--init", str(init)]
+    cfg, _ = train_cmd.resolve(parser.parse_args([*base, "--out", str(tmp_path / "a")]))
+    assert tc.preset("demo").random_steps > 0 and cfg.random_steps == 0
+    assert "random_steps 1024 -> 0" in capsys.readouterr().err
+    cfg, _ = train_cmd.resolve(parser.parse_args([*base, "--out", str(tmp_path / "b"),
+                                                  "--random-steps", "64"]))
+    assert cfg.random_steps == 64
+    ns = parser.parse_args(["train", "--preset", "demo", "--out", str(tmp_path / "c")])
+    assert train_cmd.resolve(ns)[0].random_steps == tc.preset("demo").random_steps

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import sys
 import time
 
 from gtrl_jax import configs
@@ -88,7 +89,13 @@ def resolve(args):
         raise GTRLError(f"--init file {args.init!r} does not exist")
     if args.stop_after is not None and args.stop_after < 1:
         raise GTRLError(f"--stop-after must be >= 1, got {args.stop_after}")
-    return tc.build(tc.preset(args.preset or "paper"), train_kw, env_kw, model_kw), False
+    cfg = tc.build(tc.preset(args.preset or "paper"), train_kw, env_kw, model_kw)
+    if args.init is not None and cfg.random_steps > 0 and "random_steps" not in train_kw:
+        # Uniform-random warm-up actions would throw the pre-trained policy's hot start away.
+        print(f"gtrl train: --init: random_steps {cfg.random_steps} -> 0 (the pre-trained policy "
+              f"acts from the first step; pass --random-steps to keep a warm-up)", file=sys.stderr)
+        cfg = configs.replace(cfg, random_steps=0)
+    return cfg, False
 
 
 def run(args) -> int:
