@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Every GPU measurement of bench/RESULTS.md in one device call (< 600 s), each step capped so
+# Every GPU measurement of bench/RESULTS.md in one device call (< 520 s), each step capped so
 # that a slow one cannot starve the next; results land under $OUT (default /tmp/gpu_all).
 #
 #   bash bench/gpu_all.sh               # on the GPU machine, from the repository root
@@ -22,13 +22,13 @@ step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $OUT/NAME.
   echo "[$name] exit $? after $((SECONDS - t0)) s"; tail -n 25 "$OUT/$name.log"
 }
 
-step env_throughput 140 python3 bench/env_throughput.py --n-envs 1 64 1024 4096 \
+step env_throughput 120 python3 bench/env_throughput.py --n-envs 1 64 1024 4096 \
   --sizes 160x120 80x60 --raycasters analytic mjx --steps 20 --breakdown --mjx-max-envs 1024 \
-  --max-seconds 100 --json "$OUT/env_throughput_gpu.json"
-step train_throughput 170 python3 bench/train_throughput.py --seeds 1,5,32 \
-  --layouts shared,separate --paper-steps 10000 --budget-s 120 --out "$OUT/train_throughput.json"
-step gtrl_vs_vanilla 270 python3 bench/gtrl_vs_vanilla.py --out /tmp/gvv \
-  --total-steps "$GVV_STEPS" --budget-s 200
+  --max-seconds 90 --json "$OUT/env_throughput_gpu.json"
+step train_throughput 150 python3 bench/train_throughput.py --seeds 1,5,32 \
+  --layouts shared,separate --paper-steps 10000 --budget-s 100 --out "$OUT/train_throughput.json"
+step gtrl_vs_vanilla 230 python3 bench/gtrl_vs_vanilla.py --out /tmp/gvv \
+  --total-steps "$GVV_STEPS" --budget-s 170
 cp /tmp/gvv/results.json "$OUT/gtrl_vs_vanilla.json" 2>/dev/null
 cp /tmp/gvv/learning_curves.png "$OUT/gtrl_vs_vanilla.png" 2>/dev/null
 cp /tmp/gvv/pretrain/loss.csv "$OUT/pretrain_loss.csv" 2>/dev/null
