@@ -92,11 +92,10 @@ def gelu(x, exact: bool = True) -> np.ndarray:
     return _gelu_twice(y, exact, _Scratch(2)) * np.float32(0.5)
 
 
-def _normalize(x, eps, out=None):
+def _normalize(x, eps, mean_vec, out=None):
     """(x - mean) / sqrt(var + eps) over the last axis: a LayerNorm whose scale and bias are
     folded into the next layer (written into out[..., :-1] when given). The means are
-    matrix-vector products: numpy's reductions over a short last axis are slower."""
-    mean_vec = np.full(x.shape[-1], 1.0 / x.shape[-1], np.float32)
+    products with mean_vec = full(D, 1/D): numpy's reductions over a short last axis are slower."""
     xc = x - (x @ mean_vec)[..., None]
     std = np.sqrt((xc * xc) @ mean_vec + np.float32(eps))
     if out is None:
@@ -215,6 +214,7 @@ class Policy:
         self.patch_w = p("encoder/patch_embed/kernel") / np.float32(255.0)
         self.patch_b = p("encoder/patch_embed/bias")
         dim = self.patch_w.shape[1]
+        self._mean_vec = np.full(dim, 1.0 / dim, np.float32)  # token means as a product
         if self.kind == "got":
             self.goal_w, self.goal_b = p("encoder/goal_token/kernel"), p("encoder/goal_token/bias")
             self.pos = p("encoder/pos_embed")
@@ -282,7 +282,7 @@ class Policy:
     def _block(self, x, blk, first_only: bool):
         t, (heads, hd) = x.shape[0], (self.heads, self.head_dim)
         inner = heads * hd
-        n = _normalize(x, self.eps, self._normed.get((t, x.shape[1] + 1))[0])
+        n = _normalize(x, self.eps, self._mean_vec, self._normed.get((t, x.shape[1] + 1))[0])
         # Projections computed transposed, (q|k|v, head, head_dim, token): every attention
         # product below then multiplies contiguous (or transposed-contiguous) matrices and
         # the softmax reduces over a leading axis — both faster in numpy than the
@@ -296,7 +296,7 @@ class Policy:
         att = _softmax_(k.transpose(0, 2, 1) @ q, axis=1)           # (heads, keys, queries)
         mixed = (v @ att).reshape(inner, tq)                         # (heads·head_dim, queries)
         x = (x[:1] if first_only else x) + mixed.T @ blk["out"][0] + blk["out"][1]
-        n = _normalize(x, self.eps, self._normed.get((tq, x.shape[1] + 1))[0])
+        n = _normalize(x, self.eps, self._mean_vec, self._normed.get((tq, x.shape[1] + 1))[0])
         # The (tokens × mlp_dim) activation goes into a reused buffer: a fresh one per call
         # costs page faults comparable to the matmul itself.
         w_in = blk["mlp_in"]
@@ -318,7 +318,8 @@ class Policy:
         last = len(self.blocks) - 1
         for i, blk in enumerate(self.blocks):
             x = self._block(x, blk, first_only=(i == last and self.pool != "mean"))
-        latent = _normalize(x.mean(axis=0) if self.pool == "mean" else x[0], self.eps)
+        latent = _normalize(x.mean(axis=0) if self.pool == "mean" else x[0], self.eps,
+                            self._mean_vec)
         if self.kind == "vit":
             latent = np.concatenate([latent, goal @ self.goal_w + self.goal_b])
         return latent
