@@ -1,35 +1,39 @@
 #!/usr/bin/env bash
-# Every GPU measurement of bench/RESULTS.md in one device call (< 520 s), each step capped so
-# that a slow one cannot starve the next; results land under $OUT (default /tmp/gpu_all).
+# Every GPU measurement of bench/RESULTS.md in one device call, each step capped so that a
+# slow one cannot starve the next. Everything lands in one archive, $OUT/gpu_all.tar.gz
+# (rewritten after every step, so a call cut short still returns what finished; the device
+# returns at most 8 files), plus $OUT/summary.txt.
 #
-#   bash bench/gpu_all.sh               # on the GPU machine, from the repository root
-#   GVV_STEPS=20000 bash bench/gpu_all.sh
+#   bash bench/gpu_all.sh                         # on the GPU machine, from the repository root
+#   STEPS="env train" ENV_ARGS="--n-envs 4096 ..." bash bench/gpu_all.sh
 #
 # env throughput (issue 2) -> training throughput (issue 4) -> GTRL vs vanilla on lab (issue 6).
 set -u
 OUT=${OUT:-/tmp/gpu_all}
-GVV_STEPS=${GVV_STEPS:-5000}
+STAGE=$(mktemp -d)
+STEPS=${STEPS:-env train gvv}
+ENV_ARGS=${ENV_ARGS:---n-envs 1 64 1024 4096 --sizes 160x120 80x60 --raycasters analytic mjx \
+--steps 20 --breakdown --mjx-max-envs 1024 --max-seconds 90}
+TRAIN_ARGS=${TRAIN_ARGS:---seeds 1,5,32 --layouts shared,separate --paper-steps 2000 --budget-s 150}
+GVV_ARGS=${GVV_ARGS:---total-steps 5000 --budget-s 170}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 { nvidia-smi -L; python3 -c "import jax; print('jax', jax.__version__, jax.devices())"; } \
-  > "$OUT/device.txt" 2>&1
-cat "$OUT/device.txt"
+  > "$STAGE/device.txt" 2>&1
+cat "$STAGE/device.txt" | tee "$OUT/summary.txt"
 
-step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $OUT/NAME.{log,err}
+step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $STAGE/NAME.{log,err}
   local name=$1 cap=$2; shift 2
+  case " $STEPS " in *" $name "*) ;; *) return ;; esac
   local t0=$SECONDS
-  timeout "$cap" "$@" > "$OUT/$name.log" 2> "$OUT/$name.err"
-  echo "[$name] exit $? after $((SECONDS - t0)) s"; tail -n 25 "$OUT/$name.log"
+  timeout "$cap" "$@" > "$STAGE/$name.log" 2> "$STAGE/$name.err"
+  echo "[$name] exit $? after $((SECONDS - t0)) s" | tee -a "$OUT/summary.txt"
+  tail -n 25 "$STAGE/$name.log" | tee -a "$OUT/summary.txt"
+  tar -czf "$OUT/gpu_all.tar.gz" -C "$STAGE" .
 }
 
-step env_throughput 120 python3 bench/env_throughput.py --n-envs 1 64 1024 4096 \
-  --sizes 160x120 80x60 --raycasters analytic mjx --steps 20 --breakdown --mjx-max-envs 1024 \
-  --max-seconds 90 --json "$OUT/env_throughput_gpu.json"
-step train_throughput 150 python3 bench/train_throughput.py --seeds 1,5,32 \
-  --layouts shared,separate --paper-steps 10000 --budget-s 100 --out "$OUT/train_throughput.json"
-step gtrl_vs_vanilla 230 python3 bench/gtrl_vs_vanilla.py --out /tmp/gvv \
-  --total-steps "$GVV_STEPS" --budget-s 170
-cp /tmp/gvv/results.json "$OUT/gtrl_vs_vanilla.json" 2>/dev/null
-cp /tmp/gvv/learning_curves.png "$OUT/gtrl_vs_vanilla.png" 2>/dev/null
-cp /tmp/gvv/pretrain/loss.csv "$OUT/pretrain_loss.csv" 2>/dev/null
+# shellcheck disable=SC2086  # the *_ARGS are word lists
+step env 150 python3 bench/env_throughput.py $ENV_ARGS --json "$STAGE/env_throughput_gpu.json"
+step train 240 python3 bench/train_throughput.py $TRAIN_ARGS --out "$STAGE/train_throughput.json"
+step gvv 230 python3 bench/gtrl_vs_vanilla.py --out "$STAGE/gvv" $GVV_ARGS
 true

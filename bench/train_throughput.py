@@ -208,7 +208,6 @@ def main(argv=None) -> int:
         Path(args.out).write_text(json.dumps(report, indent=1))
 
     phase("memory", bench_memory)
-    phase("paper", lambda: bench_paper(args.paper_seeds, args.paper_steps))
     for s in seeds_list:
         phase(f"env:{s}", lambda s=s: bench_env(paper, s, args.chunks))
     for layout in args.layouts.split(","):
@@ -217,6 +216,7 @@ def main(argv=None) -> int:
                   lambda s=s, layout=layout: bench_updates(paper, s, layout, args.updates,
                                                            args.repeats))
     phase("fast", lambda: bench_fast(args.chunks))
+    phase("paper", lambda: bench_paper(args.paper_seeds, args.paper_steps))  # longest: last
     report["total_s"] = _now() - t_start
     Path(args.out).write_text(json.dumps(report, indent=1))
     print_table(report)

@@ -7,16 +7,23 @@
 
 Imports numpy and the standard library only (a robot copies this file, or installs the
 project without extras). The forward pass is the Flax actor's (gtrl_jax/encoders.py,
-gtrl_jax/networks.py) in float32, read top to bottom, with exact shortcuts (same function,
-different float rounding):
+gtrl_jax/networks.py) in float32, read top to bottom, with exact shortcuts (the same
+function up to float rounding; weights are multiplied out once, in float64, at load):
 - 1/255 is folded into the first layer's weights (patch embedding / first conv);
-- 1/sqrt(head_dim) is folded into the query weights;
 - every LayerNorm's scale and bias are folded into the layer after it (a trailing 1 column
-  carries the bias), and GELU's ½ into the MLP's output weights;
-- the actor reads only the goal token (index 0) of the last block, so the last block
-  computes keys/values for every token but the query, attention row, output projection
-  and MLP of token 0 alone (GoT and class-token ViT; mean-pool ViT needs all rows).
-The erf GELU is evaluated as x·½(1 + tanh(x·P(|x|))) (|error| < 1e-6, see _GELU_ERF_P).
+  of its output carries the bias);
+- the residual stream is kept centred (each token's mean over D is 0: the weights writing
+  into it have their mean over D removed), so a LayerNorm is x / sqrt(mean(x²) + eps);
+- attention is multiplied out per head: logits n A_h nᵀ with A_h = Q_h K_hᵀ/√head_dim and
+  output Σ_h softmax(·) n M_h with M_h = V_h O_h — (D+1)-wide products, no q/k/v and no
+  output projection; the softmax skips its max shift when a bound computed at load shows
+  every logit within ±60;
+- GELU(h) = ½h + ½|h|·tanh(R(|h|)): the linear half of the MLP is one small product
+  n (½ W_in W_out), the odd half runs 15 passes over the (tokens × mlp_dim) activation
+  (_odd_gelu_; |error| < 1e-6 for the erf GELU, see _GELU_P);
+- the actor reads only the goal token (index 0) of the last block, so the last block runs
+  the attention row and MLP of token 0 alone (GoT and class-token ViT; mean-pool ViT needs
+  all rows).
 """
 from __future__ import annotations
 
@@ -36,84 +43,104 @@ __all__ = ["load", "Policy", "FORMAT", "FORMAT_VERSION", "META_KEY", "gelu", "si
 
 # --- numerics -------------------------------------------------------------------------
 
-# Exact (erf) GELU as x·½(1 + tanh(x·P(|x|))) with P of degree 6, a weighted minimax fit of
-# atanh(erf(x/√2))/x: |error| < 1e-6 against the float64 erf GELU over all float32 inputs
-# (XLA's own float32 erf GELU is 1.3e-6 off), in 17 passes over the (tokens × mlp_dim)
-# activation where a rational erf needs 26 — that activation is where latency is spent.
-# atanh∘erf grows like x·|x|, so a polynomial in |x| (not x²) converges fast.
-_GELU_ERF_P = tuple(np.float32(c) for c in (
-    7.97789182e-01, 5.09339746e-04, 3.54456585e-02, 5.26481114e-04, 8.84456989e-05,
-    -2.61075588e-04, 3.40166104e-05))
-# The tanh-approximate GELU (jax.nn.gelu(approximate=True)): tanh(√(2/π)(x + 0.044715 x³)).
-_GELU_TANH = (np.float32(math.sqrt(2.0 / math.pi)), np.float32(0.044715 * math.sqrt(2.0 / math.pi)))
+# GELU(x) = ½(x + |x|·tanh(|x|·P(|x|))), tanh being odd. Exact (erf) GELU: P of degree 6, a
+# weighted minimax fit of atanh(erf(x/√2))/x, evaluated as below in float32: |error| < 1e-6
+# against the float64 erf GELU (tests/test_export.py); atanh∘erf grows like x·|x|, so a
+# polynomial in |x| (not x²) converges fast. tanh GELU (jax.nn.gelu(approximate=True)):
+# P(u) = √(2/π)(1 + 0.044715 u²). Coefficients from the constant term up.
+_GELU_P = {
+    True: (7.977850322e-01, 5.285837335e-04, 3.541264583e-02, 5.538990444e-04,
+           7.663658122e-05, -2.585458901e-04, 3.380419703e-05),
+    False: (math.sqrt(2.0 / math.pi), 0.0, 0.044715 * math.sqrt(2.0 / math.pi)),
+}
 
 
-class _Scratch:
-    """Float32 work arrays per activation shape, reused across calls (fresh half-megabyte
-    arrays on every call cost page faults)."""
-
-    def __init__(self, count: int, fill_last_column: float | None = None):
-        self.count, self.fill, self.by_shape = count, fill_last_column, {}
-
-    def get(self, shape):
-        if shape not in self.by_shape:
-            arrays = [np.empty(shape, np.float32) for _ in range(self.count)]
-            if self.fill is not None:
-                for a in arrays:
-                    a[..., -1] = self.fill
-            self.by_shape[shape] = arrays
-        return self.by_shape[shape]
+def _gelu_odd_part(exact: bool):
+    """(α, r) with |x|·tanh(|x|·P(|x|)) = (1/α)·|y|·tanh(R(|y|)) for y = αx, where
+    R(u) = u^(m+1) + r[0]·u^m + … + r[-1]·u is monic: α = c_m^(1/(m+1)) scales the input
+    (folded into the layer before), so Horner's first step is an add, not a multiply."""
+    c = _GELU_P[exact]
+    m = len(c) - 1
+    alpha = c[m] ** (1.0 / (m + 1))
+    r = tuple(np.float32(c[k] / alpha ** (k + 1)) for k in range(m - 1, -1, -1))
+    return alpha, r
 
 
-def _gelu_twice(x, exact: bool, scratch: _Scratch):
-    """2·GELU(x) in place (the runtime folds the ½ into the next layer's weights)."""
-    u, p = scratch.get(x.shape)[:2]
-    if exact:
-        np.abs(x, out=u)
-        np.multiply(u, _GELU_ERF_P[-1], out=p)
-        for c in _GELU_ERF_P[-2:0:-1]:
-            p += c
-            p *= u
-        p += _GELU_ERF_P[0]
+def _odd_gelu_(y, r, p):
+    """y ← |y|·tanh(R(|y|)) in place (p: a work array of y's shape). The passes over the
+    (tokens × mlp_dim) activation are where the runtime spends its time: 15 for erf GELU."""
+    u = np.abs(y, out=y)
+    if r[0] == 0:
+        np.multiply(u, u, out=p)
     else:
-        np.multiply(x, x, out=p)
-        p *= _GELU_TANH[1]
-        p += _GELU_TANH[0]
-    p *= x
+        np.add(u, r[0], out=p)
+        p *= u
+    for c in r[1:]:
+        if c != 0:
+            p += c
+        p *= u
     np.tanh(p, out=p)
-    p += np.float32(1.0)
-    x *= p
-    return x
+    u *= p
+    return u
+
+
+class _OnesColumn:
+    """Reused float32 (rows, width) arrays whose last column is 1: the [normalize(x), 1]
+    inputs of the layers that carry a folded LayerNorm bias."""
+
+    def __init__(self):
+        self.by_shape = {}
+
+    def get(self, rows: int, width: int):
+        if (rows, width) not in self.by_shape:
+            a = np.empty((rows, width), np.float32)
+            a[:, -1] = 1.0
+            self.by_shape[rows, width] = a
+        return self.by_shape[rows, width]
 
 
 def gelu(x, exact: bool = True) -> np.ndarray:
     """GELU of float32 x (a new array): erf form if `exact`, else the tanh approximation."""
-    y = np.array(x, dtype=np.float32)
-    return _gelu_twice(y, exact, _Scratch(2)) * np.float32(0.5)
+    x = np.asarray(x, dtype=np.float32)
+    alpha, r = _gelu_odd_part(exact)
+    y = x * np.float32(alpha)
+    with np.errstate(over="ignore"):  # R(|y|) overflows to inf for |x| ≳ 1e5: tanh(inf) = 1
+        odd = _odd_gelu_(y, r, np.empty_like(y))
+    return np.float32(0.5) * x + np.float32(0.5 / alpha) * odd
 
 
 def _normalize(x, eps, mean_vec, out=None):
-    """(x - mean) / sqrt(var + eps) over the last axis: a LayerNorm whose scale and bias are
-    folded into the next layer (written into out[..., :-1] when given). The means are
-    products with mean_vec = full(D, 1/D): numpy's reductions over a short last axis are slower."""
-    xc = x - (x @ mean_vec)[..., None]
-    std = np.sqrt((xc * xc) @ mean_vec + np.float32(eps))
+    """x / sqrt(mean(x²) + eps) over the last axis: the LayerNorm of a token whose mean is
+    already 0 (the runtime keeps its residual stream centred), scale and bias folded into the
+    next layer (written into out[..., :-1] when given). The mean is a product with
+    mean_vec = full(D, 1/D): numpy's reductions over a short last axis are slower."""
+    std = np.sqrt((x * x) @ mean_vec + np.float32(eps))
     if out is None:
-        return xc / std[..., None]
-    np.divide(xc, std[..., None], out=out[..., :-1])
+        return x / std[..., None]
+    np.divide(x, std[..., None], out=out[..., :-1])
     return out
 
 
 def _fold_norm(scale, bias, kernel, kernel_bias=None):
     """Weights acting on normalize(x) with a trailing 1 column: LayerNorm(x) @ kernel + b
     = [normalize(x), 1] @ [[scale ⊙ kernel], [bias @ kernel + b]] (exact algebra)."""
-    b = bias @ kernel + (0.0 if kernel_bias is None else kernel_bias)
-    return np.concatenate([scale[:, None] * kernel, b[None]]).astype(np.float32)
+    scale, bias, kernel = (np.asarray(a, np.float64) for a in (scale, bias, kernel))
+    b = bias @ kernel + (0.0 if kernel_bias is None else np.asarray(kernel_bias, np.float64))
+    return np.concatenate([scale[:, None] * kernel, b[None]])  # float64: callers fold on
 
 
-def _softmax_(x, axis):
-    """Softmax along `axis`, in place."""
-    x -= x.max(axis=axis, keepdims=True)
+def _centre(w, axis=-1):
+    """w minus its mean over `axis` (the D outputs of a layer writing into the residual
+    stream), computed in float64, stored float32."""
+    w = np.asarray(w, np.float64)
+    return np.ascontiguousarray(w - w.mean(axis=axis, keepdims=True), np.float32)
+
+
+def _softmax_(x, axis, shift: bool = True):
+    """Softmax along `axis`, in place; `shift=False` skips subtracting the max, for logits
+    known to lie in [-60, 60] (exp neither overflows nor leaves the normal range)."""
+    if shift:
+        x -= x.max(axis=axis, keepdims=True)
     np.exp(x, out=x)
     x /= x.sum(axis=axis, keepdims=True)
     return x
@@ -131,8 +158,10 @@ def sincos_posemb(rows: int, cols: int, dim: int, temperature: float = 10000.0) 
 
 def command(action, v_max: float, omega_max: float) -> tuple[float, float]:
     """The env's action mapping: v = (a0 + 1)/2 · v_max, ω = a1 · ω_max (a clipped to [-1, 1])."""
-    a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-    return float((a[0] + 1.0) * 0.5 * v_max), float(a[1] * omega_max)
+    if len(action) != 2:
+        raise ValueError(f"action must be (a_v, a_omega), got {len(action)} values")
+    a0, a1 = (min(max(float(a), -1.0), 1.0) for a in action)  # NaN stays NaN
+    return (a0 + 1.0) * 0.5 * v_max, a1 * omega_max
 
 
 # --- loading --------------------------------------------------------------------------
@@ -195,8 +224,8 @@ class Policy:
         self.gelu_exact = bool(model["gelu_exact"])
         self.v_max, self.omega_max = float(meta["v_max"]), float(meta["omega_max"])
         p = _Params(arrays)
-        self._scratch, self._hidden = _Scratch(2), _Scratch(1)
-        self._normed = _Scratch(1, fill_last_column=1.0)  # [normalize(x), 1] inputs
+        self._gelu_r = _gelu_odd_part(self.gelu_exact)[1]
+        self._normed = _OnesColumn()
         self.actor_hidden = [(p(f"actor/hidden_{i}/kernel"), p(f"actor/hidden_{i}/bias"))
                              for i in range(len(model["actor_hidden"]))]
         if self.kind in ("got", "vit"):
@@ -211,12 +240,15 @@ class Policy:
     def _prepare_transformer(self, p, model):
         self.heads, self.head_dim = model["heads"], model["head_dim"]
         self.pool = "goal" if self.kind == "got" else model["vit_pool"]
-        self.patch_w = p("encoder/patch_embed/kernel") / np.float32(255.0)
+        # The residual stream is kept centred (every token's mean over D is 0): LayerNorm
+        # ignores a token's mean, so every weight that writes into the stream has its mean
+        # over the D outputs removed (_centre) and the LayerNorms skip their centring.
+        self.patch_w = _centre(p("encoder/patch_embed/kernel") / 255.0)
         self.patch_b = p("encoder/patch_embed/bias")
         dim = self.patch_w.shape[1]
         self._mean_vec = np.full(dim, 1.0 / dim, np.float32)  # token means as a product
         if self.kind == "got":
-            self.goal_w, self.goal_b = p("encoder/goal_token/kernel"), p("encoder/goal_token/bias")
+            self.goal_w, self.goal_b = _centre(p("encoder/goal_token/kernel")), p("encoder/goal_token/bias")
             self.pos = p("encoder/pos_embed")
         else:
             self.cls = p("encoder/cls_token") if self.pool == "cls" else None
@@ -224,21 +256,69 @@ class Policy:
             self.sincos = (sincos_posemb(self.rows, self.cols, dim)
                            if model["vit_posemb"] == "sincos" else None)
             self.goal_w, self.goal_b = p("encoder/goal_embed/kernel"), p("encoder/goal_embed/bias")
-        inner = self.heads * self.head_dim
-        scale = np.float32(1.0 / math.sqrt(self.head_dim))
-        self.blocks = []
-        for i in range(model["blocks"]):
-            b = f"encoder/block_{i}/"
-            qkv = p(b + "qkv/kernel")
-            qkv = np.concatenate([qkv[:, :inner] * scale, qkv[:, inner:]], axis=1)
-            ln1, ln2 = (p(b + "ln1/scale"), p(b + "ln1/bias")), (p(b + "ln2/scale"), p(b + "ln2/bias"))
-            self.blocks.append(dict(
-                qkv_t=np.ascontiguousarray(_fold_norm(*ln1, qkv).T),  # (3·inner, D+1)
-                out=(p(b + "out/kernel"), p(b + "out/bias")),
-                mlp_in=_fold_norm(*ln2, p(b + "mlp_in/kernel"), p(b + "mlp_in/bias")),
-                # ½ of GELU folded in: the block computes 2·GELU (_gelu_twice).
-                mlp_out=(p(b + "mlp_out/kernel") * np.float32(0.5), p(b + "mlp_out/bias"))))
+        self.blocks = [self._prepare_block(p, f"encoder/block_{i}/", dim)
+                       for i in range(model["blocks"])]
         self._fold_ln_out(p, dim)
+        # Every additive term of the input tokens in one array: row 0 the goal token's bias
+        # (GoT) or the class token (ViT), the patch rows the embedding bias (+ sin-cos), then
+        # the learned position embedding over all rows.
+        patches = self.rows * self.cols
+        self._prefix = int(self.kind == "got" or self.pool == "cls")
+        add = np.tile(self.patch_b, (patches, 1))
+        if self.kind == "vit" and self.sincos is not None:
+            add += self.sincos
+        if self._prefix:
+            add = np.concatenate([(self.goal_b if self.kind == "got" else self.cls)[None], add])
+        if self.pos is not None:
+            add += self.pos
+        self._token_add = _centre(add)
+        self._tokens = np.zeros((self._prefix + patches, dim), np.float32)
+        # One work array, reused by every call (fresh half-megabyte arrays per call cost page
+        # faults), holds first the float32 patches, then the MLP activation and its GELU work
+        # array: sharing it keeps the per-call memory within the core's L2.
+        hidden = 2 * self._tokens.shape[0] * self.blocks[0]["mlp_in"].shape[1]
+        self._work = np.empty(max(hidden, self.patch_w.size // dim * patches), np.float32)
+
+    def _prepare_block(self, p, b, dim):
+        """One block's weights, multiplied out in float64 (exact algebra, float32 storage).
+
+        Attention: with n = [normalize(x), 1] and per head h the folded query/key/value
+        weights Q_h, K_h, V_h ((D+1) × head_dim) and output rows O_h (head_dim × D), the
+        logits are n A_h nᵀ with A_h = Q_h K_hᵀ / √head_dim and the output is
+        Σ_h softmax(…) n M_h with M_h = V_h O_h: (D+1)-wide products in place of
+        head_dim-wide ones (D + 1 < head_dim in the default model) and no output projection.
+        MLP: GELU(h) = ½(h + |h|·tanh(…)), so GELU(h) O + b = n (½ W O) + odd(αh) O/(2α) + b:
+        the linear half is one small product, the scale α of _gelu_odd_part rides on W."""
+        heads, hd = self.heads, self.head_dim
+        inner = heads * hd
+        f64 = lambda name: p(name).astype(np.float64)  # noqa: E731
+        qkv = _fold_norm(p(b + "ln1/scale"), p(b + "ln1/bias"), p(b + "qkv/kernel"))
+        q, k, v = (qkv[:, j * inner:(j + 1) * inner].reshape(dim + 1, heads, hd) for j in range(3))
+        out_w = f64(b + "out/kernel").reshape(heads, hd, dim)
+        logits = np.einsum("ihc,jhc->hij", q, k) / math.sqrt(hd)   # A_h[i, j] at [h, i, j]
+        values = np.einsum("ihc,hcd->ihd", v, out_w)                # M_h[i, d] at [i, h, d]
+        w_in = _fold_norm(p(b + "ln2/scale"), p(b + "ln2/bias"), p(b + "mlp_in/kernel"),
+                          p(b + "mlp_in/bias"))
+        w_out = f64(b + "mlp_out/kernel")
+        # Biases ride on n's ones column: the output bias split over the heads (each head's
+        # attention weights sum to 1), the MLP's output bias on its linear half.
+        values[dim] += f64(b + "out/bias") / heads
+        linear = 0.5 * w_in @ w_out
+        linear[dim] += f64(b + "mlp_out/bias")
+        # |logit| = |n A_h nᵀ| ≤ ‖n‖² ‖A_h‖₂ ≤ (D + 1) ‖A_h‖₂: the softmax may skip its max
+        # shift when that bound is safe for exp in float32 (decided once per model).
+        bound = (dim + 1) * max(np.linalg.norm(a, 2) for a in logits)
+        alpha, _ = _gelu_odd_part(self.gelu_exact)
+        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
+        return dict(
+            # n @ keys = [n A_hᵀ] at (token, head, ·); query_row: n_0 @ query_row = [n_0 A_h]
+            keys=f32(logits.transpose(2, 0, 1).reshape(dim + 1, heads * (dim + 1))),
+            query_row=f32(logits.transpose(1, 0, 2).reshape(dim + 1, heads * (dim + 1))),
+            values=_centre(values).reshape(dim + 1, heads * dim),   # n @ values = [n M_h]
+            softmax_shift=bool(bound > 60.0),
+            mlp_in=f32(w_in * alpha),
+            mlp_linear=_centre(linear),
+            mlp_out=_centre(w_out / (2.0 * alpha)))
 
     def _fold_ln_out(self, p, dim):
         """ln_out's scale/bias into the actor's first layer (its first `dim` input rows)."""
@@ -270,51 +350,47 @@ class Policy:
         goal = np.asarray(goal, dtype=np.float32)
         if goal.shape != (2,):
             raise ValueError(f"goal must be (d̂, Δφ̂) of shape (2,), got {goal.shape}")
-        if not np.all(np.isfinite(goal)):
+        if not np.isfinite(goal).all():
             raise ValueError(f"goal {goal} is not finite: refusing to act on it")
         return image, goal
 
     def _patches(self, image):
-        ph, pw = self.height // self.rows, self.width // self.cols
-        x = image.reshape(self.rows, ph, self.cols, pw, self.in_channels).transpose(0, 2, 1, 3, 4)
-        return x.reshape(self.rows * self.cols, ph * pw * self.in_channels).astype(np.float32)
+        """(patches, ph·pw·channels) float32, row-major patches: one converting copy."""
+        ph, row = self.height // self.rows, self.width // self.cols * self.in_channels
+        out = self._work[:self.rows * self.cols * ph * row].reshape(self.rows, self.cols, ph, row)
+        np.copyto(out, image.reshape(self.rows, ph, self.cols, row).transpose(0, 2, 1, 3))
+        return out.reshape(self.rows * self.cols, ph * row)
 
     def _block(self, x, blk, first_only: bool):
-        t, (heads, hd) = x.shape[0], (self.heads, self.head_dim)
-        inner = heads * hd
-        n = _normalize(x, self.eps, self._mean_vec, self._normed.get((t, x.shape[1] + 1))[0])
-        # Projections computed transposed, (q|k|v, head, head_dim, token): every attention
-        # product below then multiplies contiguous (or transposed-contiguous) matrices and
-        # the softmax reduces over a leading axis — both faster in numpy than the
-        # token-major layout with its transposes.
-        if first_only:  # keys/values of every token, the query of token 0 only
-            q = (blk["qkv_t"][:inner] @ n[0]).reshape(heads, hd, 1)
-            k, v = (blk["qkv_t"][inner:] @ n.T).reshape(2, heads, hd, t)
+        t, d = x.shape
+        heads = self.heads
+        n = _normalize(x, self.eps, self._mean_vec, self._normed.get(t, d + 1))
+        # Every attention array is key-major, (key, head, ·): the products are plain 2-D
+        # matmuls, the softmax reduces over the leading axis, and the output comes out
+        # token-major (both faster in numpy than per-head stacks).
+        values = n @ blk["values"]                                    # (key, (head, d))
+        if first_only:  # the goal token's query row only
+            logits = n @ (n[0] @ blk["query_row"]).reshape(heads, d + 1).T   # (key, head)
+            x = x[:1]
         else:
-            q, k, v = (blk["qkv_t"] @ n.T).reshape(3, heads, hd, t)
-        tq = q.shape[2]
-        att = _softmax_(k.transpose(0, 2, 1) @ q, axis=1)           # (heads, keys, queries)
-        mixed = (v @ att).reshape(inner, tq)                         # (heads·head_dim, queries)
-        x = (x[:1] if first_only else x) + mixed.T @ blk["out"][0] + blk["out"][1]
-        n = _normalize(x, self.eps, self._mean_vec, self._normed.get((tq, x.shape[1] + 1))[0])
-        # The (tokens × mlp_dim) activation goes into a reused buffer: a fresh one per call
-        # costs page faults comparable to the matmul itself.
+            logits = (n @ blk["keys"]).reshape(t * heads, d + 1) @ n.T       # ((key, head), query)
+        att = _softmax_(logits.reshape(t, -1), axis=0, shift=blk["softmax_shift"])
+        x = x + att.reshape(t * heads, -1).T @ values.reshape(t * heads, d)
+        tq = x.shape[0]
+        n = _normalize(x, self.eps, self._mean_vec, self._normed.get(tq, d + 1))
+        # The (tokens × mlp_dim) activation goes into reused buffers: fresh ones per call
+        # cost page faults comparable to the matmul itself.
         w_in = blk["mlp_in"]
-        h = np.matmul(n, w_in, out=self._hidden.get((tq, w_in.shape[1]))[0])
-        h = _gelu_twice(h, self.gelu_exact, self._scratch)
-        return x + h @ blk["mlp_out"][0] + blk["mlp_out"][1]
+        h, p = self._work[:2 * tq * w_in.shape[1]].reshape(2, tq, w_in.shape[1])
+        _odd_gelu_(np.matmul(n, w_in, out=h), self._gelu_r, p)
+        return x + h @ blk["mlp_out"] + n @ blk["mlp_linear"]
 
     def _encode_transformer(self, image, goal):
-        x = self._patches(image) @ self.patch_w + self.patch_b
+        tokens = self._tokens
+        np.matmul(self._patches(image), self.patch_w, out=tokens[self._prefix:])
         if self.kind == "got":
-            x = np.concatenate([(goal @ self.goal_w + self.goal_b)[None], x]) + self.pos
-        else:
-            if self.sincos is not None:
-                x = x + self.sincos
-            if self.cls is not None:
-                x = np.concatenate([self.cls[None], x])
-            if self.pos is not None:
-                x = x + self.pos
+            np.matmul(goal, self.goal_w, out=tokens[0])
+        x = tokens + self._token_add
         last = len(self.blocks) - 1
         for i, blk in enumerate(self.blocks):
             x = self._block(x, blk, first_only=(i == last and self.pool != "mean"))

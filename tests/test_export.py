@@ -58,6 +58,39 @@ def test_numpy_runtime_matches_jax_actor(exported):
     assert worst < 1e-5, worst
 
 
+def _perturbed(params, key, qkv_gain):
+    """params + N(0, 0.3²) everywhere (LayerNorm scales/biases and all biases leave their
+    init values), query/key/value kernels times qkv_gain (large logits)."""
+    leaves, tree = jax.tree_util.tree_flatten_with_path(params)
+    out = []
+    for (path, a), k in zip(leaves, jax.random.split(key, len(leaves))):
+        a = np.asarray(a) + 0.3 * np.asarray(jax.random.normal(k, a.shape))
+        gain = qkv_gain if any(getattr(p, "key", None) == "qkv" for p in path) else 1.0
+        out.append((a * gain).astype(np.float32))
+    return jax.tree_util.tree_unflatten(tree, out)
+
+
+@pytest.mark.parametrize("variant", ["got", "got_tanh_gelu_1block", "vit_cls", "vit_mean_sincos"])
+def test_runtime_folds_hold_for_perturbed_weights(variant, tmp_path):
+    """The runtime's weight folding (LayerNorm, centred residual stream, attention and MLP
+    products) on weights far from init; gain 4 makes the logits large enough that the
+    softmax must keep its max shift, gain 1 lets it skip the shift: both paths are checked."""
+    cfg = ModelConfig(**{**TINY, **VARIANTS[variant]})
+    params = make_networks(cfg).init(jax.random.PRNGKey(3))
+    for gain, shift in ((1.0, False), (4.0, True)):
+        noisy = _perturbed(params, jax.random.PRNGKey(5), gain)
+        path = tmp_path / f"g{gain}.npz"
+        export_policy(noisy, cfg, path, source="test", **ACTION)
+        policy = inference.load(path)
+        assert [b["softmax_shift"] for b in policy.blocks] == [shift] * cfg.blocks
+        twin = JaxPolicy(noisy, cfg, v_max=1.0, omega_max=math.pi / 2)
+        rng = np.random.default_rng(0)
+        for _ in range(6):
+            image, goal = random_obs(cfg, rng)
+            np.testing.assert_allclose(policy.act_normalized(image, goal),
+                                       twin.act_normalized(image, goal), atol=1e-5)
+
+
 def test_meta_round_trip(exported):
     cfg, _, path = exported
     meta = inference.load(path).meta
@@ -185,3 +218,7 @@ def test_gelu_matches_erf_definition():
     assert np.max(np.abs(got - ref) / np.maximum(1.0, np.abs(ref))) < 1e-6
     tanh_ref = 0.5 * x * (1 + np.tanh(math.sqrt(2 / math.pi) * (x + 0.044715 * x.astype(np.float64) ** 3)))
     assert np.max(np.abs(inference.gelu(x, exact=False) - tanh_ref)) < 1e-5
+    huge = np.array([-3e38, -1e6, 1e6, 3e38], np.float32)  # R(|x|) overflows: tanh(inf) = 1
+    for exact in (True, False):
+        g = inference.gelu(huge, exact=exact)
+        assert np.all(np.isfinite(g)) and np.all(np.abs(g - np.maximum(huge, 0)) <= 1e-7 * np.abs(huge))
