@@ -5,7 +5,7 @@
 # returns at most 8 files), plus $OUT/summary.txt.
 #
 #   bash bench/gpu_all.sh                         # on the GPU machine, from the repository root
-#   STEPS="env train" ENV_ARGS="--n-envs 4096 ..." bash bench/gpu_all.sh
+#   STEPS="train env" TRAIN_CAP=200 ENV_ARGS="--n-envs 4096 ..." bash bench/gpu_all.sh
 #
 # env throughput (issue 2) -> training throughput (issue 4) -> GTRL vs vanilla on lab (issue 6).
 set -u
@@ -24,7 +24,6 @@ cat "$STAGE/device.txt" | tee "$OUT/summary.txt"
 
 step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $STAGE/NAME.{log,err}
   local name=$1 cap=$2; shift 2
-  case " $STEPS " in *" $name "*) ;; *) return ;; esac
   local t0=$SECONDS
   timeout "$cap" "$@" > "$STAGE/$name.log" 2> "$STAGE/$name.err"
   echo "[$name] exit $? after $((SECONDS - t0)) s" | tee -a "$OUT/summary.txt"
@@ -32,8 +31,16 @@ step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $STAGE/NAM
   tar -czf "$OUT/gpu_all.tar.gz" -C "$STAGE" .
 }
 
+# Steps run in the order $STEPS names them.
 # shellcheck disable=SC2086  # the *_ARGS are word lists
-step env 150 python3 bench/env_throughput.py $ENV_ARGS --json "$STAGE/env_throughput_gpu.json"
-step train 240 python3 bench/train_throughput.py $TRAIN_ARGS --out "$STAGE/train_throughput.json"
-step gvv 230 python3 bench/gtrl_vs_vanilla.py --out "$STAGE/gvv" $GVV_ARGS
+for s in $STEPS; do
+  case $s in
+    env) step env "${ENV_CAP:-150}" python3 bench/env_throughput.py $ENV_ARGS \
+           --json "$STAGE/env_throughput_gpu.json" ;;
+    train) step train "${TRAIN_CAP:-240}" python3 bench/train_throughput.py $TRAIN_ARGS \
+             --out "$STAGE/train_throughput.json" ;;
+    gvv) step gvv "${GVV_CAP:-230}" python3 bench/gtrl_vs_vanilla.py --out "$STAGE/gvv" $GVV_ARGS ;;
+    *) echo "unknown step $s (env, train, gvv)" | tee -a "$OUT/summary.txt" ;;
+  esac
+done
 true

@@ -1,10 +1,13 @@
 """Latency of one decision of the numpy robot runtime on one CPU core.
 
-    python bench/inference_latency.py [--model got] [--repeats 2000] [--json out.json]
+    python bench/inference_latency.py [--model got] [--repeats 2000] [--rounds 5] [--json out.json]
 
 Builds the default actor (random init: latency does not depend on the values), exports it,
-loads it with `gtrl_jax.inference` and times `policy.act` on fresh random observations.
-Thread counts are pinned to 1 before numpy is imported (OMP/OpenBLAS/MKL).
+loads it with `gtrl_jax.inference` and times `policy.act` on fresh random observations
+(16 of them in turn, so caches are as cold as on a robot). Thread counts are pinned to 1
+before numpy is imported (OMP/OpenBLAS/MKL). The calls run in --rounds rounds a second apart:
+on a shared machine the neighbours' load moves whole rounds, so the table gives the median and
+p99 over all calls and the spread of the round medians.
 """
 import os
 
@@ -23,7 +26,8 @@ import numpy as np  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="got", choices=["got", "vit", "convnet"])
-    ap.add_argument("--repeats", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=2000, help="timed calls per round")
+    ap.add_argument("--rounds", type=int, default=5, help="rounds, a second apart")
     ap.add_argument("--json", default="bench/inference_latency.json")
     args = ap.parse_args()
 
@@ -46,24 +50,33 @@ def main() -> None:
                rng.uniform(-1, 1, 2).astype(np.float32)) for _ in range(16)]
     for image, goal in inputs:  # warm-up
         policy.act(image, goal)
-    times = np.empty(args.repeats)
-    for i in range(args.repeats):
-        image, goal = inputs[i % len(inputs)]
-        t0 = time.perf_counter()
-        policy.act(image, goal)
-        times[i] = time.perf_counter() - t0
+    if args.repeats < 1 or args.rounds < 1:
+        ap.error("--repeats and --rounds must be at least 1")
+    times = np.empty((args.rounds, args.repeats))
+    for r in range(args.rounds):
+        if r:
+            time.sleep(1.0)
+        for i in range(args.repeats):
+            image, goal = inputs[i % len(inputs)]
+            t0 = time.perf_counter()
+            policy.act(image, goal)
+            times[r, i] = time.perf_counter() - t0
     ms = times * 1e3
+    rounds = np.median(ms, axis=1)
     result = {
         "model": args.model, "image": f"{cfg.image_width}x{cfg.image_height}x{cfg.in_channels}",
-        "repeats": args.repeats, "median_ms": float(np.median(ms)),
+        "repeats": args.repeats, "rounds": args.rounds, "median_ms": float(np.median(ms)),
         "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()),
+        "round_median_ms": [float(v) for v in rounds],
         "threads": 1, "cpu": platform.processor() or platform.machine(),
         "cores_visible": os.cpu_count(), "numpy": np.__version__,
         "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE", ""),
     }
-    print(f"{'model':8} {'image':12} {'median ms':>10} {'p99 ms':>8} {'mean ms':>8}")
+    print(f"{'model':8} {'image':12} {'median ms':>10} {'p99 ms':>8} {'mean ms':>8} "
+          f"{'round medians ms (min-max)':>27}")
     print(f"{args.model:8} {result['image']:12} {result['median_ms']:10.3f} "
-          f"{result['p99_ms']:8.3f} {result['mean_ms']:8.3f}")
+          f"{result['p99_ms']:8.3f} {result['mean_ms']:8.3f} "
+          f"{rounds.min():>19.3f} - {rounds.max():.3f}")
     with open(args.json, "w") as f:
         json.dump(result, f, indent=2)
 

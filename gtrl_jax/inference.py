@@ -275,7 +275,7 @@ class Policy:
         self._tokens = np.zeros((self._prefix + patches, dim), np.float32)
         # One work array, reused by every call (fresh half-megabyte arrays per call cost page
         # faults), holds first the float32 patches, then the MLP activation and its GELU work
-        # array: sharing it keeps the per-call memory within the core's L2.
+        # array: sharing it keeps the per-call working set (and cache misses) smaller.
         hidden = 2 * self._tokens.shape[0] * self.blocks[0]["mlp_in"].shape[1]
         self._work = np.empty(max(hidden, self.patch_w.size // dim * patches), np.float32)
 
