@@ -7,7 +7,9 @@ loads it with `gtrl_jax.inference` and times `policy.act` on fresh random observ
 (16 of them in turn, so caches are as cold as on a robot). Thread counts are pinned to 1
 before numpy is imported (OMP/OpenBLAS/MKL). The calls run in --rounds rounds a second apart:
 on a shared machine the neighbours' load moves whole rounds, so the table gives the median and
-p99 over all calls and the spread of the round medians.
+p99 over all calls and the spread of the round medians. `--inputs stacker` feeds the policy
+as the robot does: each call's stack comes from `FrameStacker.push` of a new raw frame just
+before the (timed) call, so it is in cache, as on the robot.
 """
 import os
 
@@ -28,12 +30,15 @@ def main() -> None:
     ap.add_argument("--model", default="got", choices=["got", "vit", "convnet"])
     ap.add_argument("--repeats", type=int, default=2000, help="timed calls per round")
     ap.add_argument("--rounds", type=int, default=5, help="rounds, a second apart")
+    ap.add_argument("--inputs", default="cold", choices=["cold", "stacker"],
+                    help="cold: 16 random stacks in turn; stacker: FrameStacker.push before each call")
     ap.add_argument("--json", default="bench/inference_latency.json")
     args = ap.parse_args()
 
     import jax
 
     from gtrl_jax import inference
+    from gtrl_jax.robot import FrameStacker
     from gtrl_jax.export import export_policy
     from gtrl_jax.model_config import ModelConfig
     from gtrl_jax.networks import make_networks
@@ -48,6 +53,9 @@ def main() -> None:
     shape = (cfg.image_height, cfg.image_width, cfg.in_channels)
     inputs = [(rng.integers(0, 256, shape, np.uint8),
                rng.uniform(-1, 1, 2).astype(np.float32)) for _ in range(16)]
+    stacker = FrameStacker(cfg.image_height, cfg.image_width, cfg.channels, cfg.frames)
+    frames = [rng.integers(0, 256, (cfg.image_height, cfg.image_width, 3), np.uint8)
+              for _ in range(16)]
     for image, goal in inputs:  # warm-up
         policy.act(image, goal)
     if args.repeats < 1 or args.rounds < 1:
@@ -58,6 +66,8 @@ def main() -> None:
             time.sleep(1.0)
         for i in range(args.repeats):
             image, goal = inputs[i % len(inputs)]
+            if args.inputs == "stacker":
+                image = stacker.push(frames[i % len(frames)])
             t0 = time.perf_counter()
             policy.act(image, goal)
             times[r, i] = time.perf_counter() - t0
@@ -65,7 +75,8 @@ def main() -> None:
     rounds = np.median(ms, axis=1)
     result = {
         "model": args.model, "image": f"{cfg.image_width}x{cfg.image_height}x{cfg.in_channels}",
-        "repeats": args.repeats, "rounds": args.rounds, "median_ms": float(np.median(ms)),
+        "inputs": args.inputs, "repeats": args.repeats, "rounds": args.rounds,
+        "median_ms": float(np.median(ms)),
         "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()),
         "round_median_ms": [float(v) for v in rounds],
         "threads": 1, "cpu": platform.processor() or platform.machine(),
