@@ -34,6 +34,8 @@ def main() -> None:
                     help="cold: 16 random stacks in turn; stacker: FrameStacker.push before each call")
     ap.add_argument("--json", default="bench/inference_latency.json")
     args = ap.parse_args()
+    if args.repeats < 1 or args.rounds < 1:
+        ap.error("--repeats and --rounds must be at least 1")
 
     import jax
 
@@ -58,8 +60,6 @@ def main() -> None:
               for _ in range(16)]
     for image, goal in inputs:  # warm-up
         policy.act(image, goal)
-    if args.repeats < 1 or args.rounds < 1:
-        ap.error("--repeats and --rounds must be at least 1")
     times = np.empty((args.rounds, args.repeats))
     for r in range(args.rounds):
         if r:

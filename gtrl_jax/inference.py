@@ -224,7 +224,7 @@ class Policy:
         self.gelu_exact = bool(model["gelu_exact"])
         self.v_max, self.omega_max = float(meta["v_max"]), float(meta["omega_max"])
         p = _Params(arrays)
-        self._gelu_r = _gelu_odd_part(self.gelu_exact)[1]
+        self._gelu_alpha, self._gelu_r = _gelu_odd_part(self.gelu_exact)
         self._normed = _OnesColumn()
         self.actor_hidden = [(p(f"actor/hidden_{i}/kernel"), p(f"actor/hidden_{i}/bias"))
                              for i in range(len(model["actor_hidden"]))]
@@ -244,33 +244,30 @@ class Policy:
         # ignores a token's mean, so every weight that writes into the stream has its mean
         # over the D outputs removed (_centre) and the LayerNorms skip their centring.
         self.patch_w = _centre(p("encoder/patch_embed/kernel") / 255.0)
-        self.patch_b = p("encoder/patch_embed/bias")
         dim = self.patch_w.shape[1]
         self._mean_vec = np.full(dim, 1.0 / dim, np.float32)  # token means as a product
+        # Every additive term of the input tokens in one array (`add`): row 0 the goal token's
+        # bias (GoT) or the class token (ViT), the patch rows the embedding bias (+ sin-cos),
+        # then the learned position embedding over all rows.
+        patches = self.rows * self.cols
+        add = np.tile(p("encoder/patch_embed/bias"), (patches, 1))
         if self.kind == "got":
-            self.goal_w, self.goal_b = _centre(p("encoder/goal_token/kernel")), p("encoder/goal_token/bias")
-            self.pos = p("encoder/pos_embed")
-        else:
-            self.cls = p("encoder/cls_token") if self.pool == "cls" else None
-            self.pos = (p("encoder/pos_embed") if model["vit_posemb"] == "learned" else None)
-            self.sincos = (sincos_posemb(self.rows, self.cols, dim)
-                           if model["vit_posemb"] == "sincos" else None)
+            self.goal_w = _centre(p("encoder/goal_token/kernel"))
+            first, pos = p("encoder/goal_token/bias"), p("encoder/pos_embed")
+        else:  # the ViT's goal embedding joins the latent, not the token stream
             self.goal_w, self.goal_b = p("encoder/goal_embed/kernel"), p("encoder/goal_embed/bias")
+            first = p("encoder/cls_token") if self.pool == "cls" else None
+            pos = p("encoder/pos_embed") if model["vit_posemb"] == "learned" else None
+            if model["vit_posemb"] == "sincos":
+                add += sincos_posemb(self.rows, self.cols, dim)
+        self._prefix = int(first is not None)
+        if first is not None:
+            add = np.concatenate([first[None], add])
+        if pos is not None:
+            add += pos
         self.blocks = [self._prepare_block(p, f"encoder/block_{i}/", dim)
                        for i in range(model["blocks"])]
         self._fold_ln_out(p, dim)
-        # Every additive term of the input tokens in one array: row 0 the goal token's bias
-        # (GoT) or the class token (ViT), the patch rows the embedding bias (+ sin-cos), then
-        # the learned position embedding over all rows.
-        patches = self.rows * self.cols
-        self._prefix = int(self.kind == "got" or self.pool == "cls")
-        add = np.tile(self.patch_b, (patches, 1))
-        if self.kind == "vit" and self.sincos is not None:
-            add += self.sincos
-        if self._prefix:
-            add = np.concatenate([(self.goal_b if self.kind == "got" else self.cls)[None], add])
-        if self.pos is not None:
-            add += self.pos
         self._token_add = _centre(add)
         self._tokens = np.zeros((self._prefix + patches, dim), np.float32)
         # One work array, reused by every call (fresh half-megabyte arrays per call cost page
@@ -308,7 +305,7 @@ class Policy:
         # |logit| = |n A_h nᵀ| ≤ ‖n‖² ‖A_h‖₂ ≤ (D + 1) ‖A_h‖₂: the softmax may skip its max
         # shift when that bound is safe for exp in float32 (decided once per model).
         bound = (dim + 1) * max(np.linalg.norm(a, 2) for a in logits)
-        alpha, _ = _gelu_odd_part(self.gelu_exact)
+        alpha = self._gelu_alpha
         f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
         return dict(
             # n @ keys = [n A_hᵀ] at (token, head, ·); query_row: n_0 @ query_row = [n_0 A_h]
