@@ -15,18 +15,17 @@ Parameters are saved as an .npz of '/'-joined names plus a `__meta__` JSON (form
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from gtrl_jax import policy_file
 from gtrl_jax.encoders import Conv, Linear, check_observation, dummy_observation
 from gtrl_jax.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
 
-FORMAT = "gtrl-cil"
+FORMAT = policy_file.CIL_FORMAT
 
 
 class CILNet(nn.Module):
@@ -69,28 +68,24 @@ class CILPolicy:
 def save(params, model_cfg: ModelConfig, path, *, v_max: float, omega_max: float,
          goal_lambda: float) -> None:
     """Write CIL parameters + meta to `path` (.npz, atomic)."""
-    from gtrl_jax.export import flatten, write_npz_atomic
+    from gtrl_jax.export import flatten
 
-    arrays = flatten(params)
     meta = {"format": FORMAT, "model": dataclasses.asdict(model_cfg), "v_max": float(v_max),
             "omega_max": float(omega_max), "goal_lambda": float(goal_lambda)}
-    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)
-    write_npz_atomic(path, arrays)
+    try:
+        policy_file.write(path, flatten(params), meta)
+    except policy_file.PolicyFileError as e:
+        raise GTRLError(str(e)) from None
 
 
 def load(path) -> tuple[dict, ModelConfig, dict]:
     """(params, ModelConfig, meta) from a file written by `save`."""
-    import zipfile
-
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-        meta = json.loads(arrays.pop("__meta__").tobytes().decode("utf-8"))
-    except (zipfile.BadZipFile, OSError, ValueError, KeyError, UnicodeDecodeError) as e:
-        raise GTRLError(f"{path!r} is not a CIL policy file: {type(e).__name__}: {e}") from None
-    if meta.get("format") != FORMAT:
-        raise GTRLError(f"{path!r} has format {meta.get('format')!r}, expected {FORMAT!r}")
-    cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["model"].items()})
+        meta, arrays = policy_file.read(path, formats=(FORMAT,))
+        policy_file.check_finite(arrays, repr(str(path)))
+    except policy_file.PolicyFileError as e:
+        raise GTRLError(str(e)) from None
+    cfg = ModelConfig(**policy_file.model_fields(meta))
     template = CILPolicy(cfg).init(jax.random.PRNGKey(0))
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []

@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
+from gtrl_jax import policy_file
 from gtrl_jax.errors import GTRLError
 
 FORMAT = "gtrl-demos"
@@ -65,17 +64,7 @@ class Demos:
 
 
 def _atomic_save(folder: pathlib.Path, name: str, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{name}-", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, folder / name)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    policy_file.write_atomic(folder / name, write)
 
 
 def validate(frames, goal, action, episode_start) -> None:

@@ -9,13 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
-import os
-import tempfile
 
 import numpy as np
 
-from gtrl_jax import inference
+from gtrl_jax import inference, policy_file
 from gtrl_jax.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
 
@@ -36,8 +33,8 @@ def policy_meta(model_cfg: ModelConfig, *, v_max: float, omega_max: float, goal_
                 source: str = "") -> dict:
     """Everything the runtime needs besides the weights."""
     return {
-        "format": inference.FORMAT,
-        "format_version": inference.FORMAT_VERSION,
+        "format": policy_file.FORMAT,
+        "format_version": policy_file.FORMAT_VERSION,
         "model": dataclasses.asdict(model_cfg),
         "image_height": model_cfg.image_height,
         "image_width": model_cfg.image_width,
@@ -54,25 +51,6 @@ def policy_meta(model_cfg: ModelConfig, *, v_max: float, omega_max: float, goal_
     }
 
 
-def write_npz_atomic(path, arrays: dict) -> None:
-    """np.savez into a temp file beside `path`, then rename: a crash never leaves half a file."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise GTRLError(f"output folder {folder!r} does not exist; create it first")
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def export_policy(params, model_cfg: ModelConfig, out_path, *, v_max: float, omega_max: float,
                   goal_lambda: float, source: str = "") -> dict:
     """Write the actor of `params` ({'encoder', 'actor', ...}) to `out_path`; returns the meta."""
@@ -83,13 +61,13 @@ def export_policy(params, model_cfg: ModelConfig, out_path, *, v_max: float, ome
         if not (np.isfinite(value) and value > 0):
             raise GTRLError(f"{name} must be a positive number, got {value!r}")
     arrays = flatten({"encoder": params["encoder"], "actor": params["actor"]})
-    bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
-    if bad:
-        raise GTRLError(f"refusing to export non-finite parameters: {bad[:5]}")
     meta = policy_meta(model_cfg, v_max=v_max, omega_max=omega_max, goal_lambda=goal_lambda,
                        source=source)
-    arrays[inference.META_KEY] = np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)
-    write_npz_atomic(out_path, arrays)
+    try:
+        policy_file.validate(meta, arrays, "refusing to export")
+        policy_file.write(out_path, arrays, meta)
+    except policy_file.PolicyFileError as e:
+        raise GTRLError(str(e)) from None
     return meta
 
 

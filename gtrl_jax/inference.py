@@ -5,8 +5,11 @@
     v, omega = policy.act(image_stack, goal)       # uint8 (H, W, 3·K), float32 (2,)
     a = policy.act_normalized(image_stack, goal)   # the raw action tanh(mean) in [-1, 1]^2
 
-Imports numpy and the standard library only (a robot copies this file, or installs the
-project without extras). The forward pass is the Flax actor's (gtrl_jax/encoders.py,
+Imports numpy and the standard library only (a robot copies this file, policy_file.py and
+robot.py, or installs the project without extras). Safety: `load` refuses files whose weights
+do not fit their metadata or are not finite; `act` refuses goals outside the goal state's range
+(metres instead of the normalised d̂, say) and raises rather than return a non-finite or
+out-of-range command, so `RobotLoop` stops the robot instead of driving it. The forward pass is the Flax actor's (gtrl_jax/encoders.py,
 gtrl_jax/networks.py) in float32, read top to bottom, with exact shortcuts (the same
 function up to float rounding; weights are multiplied out once, in float64, at load):
 - 1/255 is folded into the first layer's weights (patch embedding / first conv);
@@ -27,18 +30,21 @@ function up to float rounding; weights are multiplied out once, in float64, at l
 """
 from __future__ import annotations
 
-import json
 import math
 import os
-import zipfile
 
 import numpy as np
 
-FORMAT = "gtrl-policy"
-FORMAT_VERSION = 1
-META_KEY = "__meta__"
+try:  # inside the package; a robot may also copy the three files side by side
+    from gtrl_jax import policy_file
+except ImportError:  # pragma: no cover - the copied-files layout
+    import policy_file
 
-__all__ = ["load", "Policy", "FORMAT", "FORMAT_VERSION", "META_KEY", "gelu", "sincos_posemb", "command"]
+__all__ = ["load", "Policy", "gelu", "sincos_posemb", "command", "GOAL_RANGE"]
+
+# The goal state's range (eqs. 16–18): d̂ = min(d / λ, 1) ∈ [0, 1], Δφ̂ = Δφ / π ∈ [−1, 1].
+GOAL_RANGE = ((0.0, 1.0), (-1.0, 1.0))
+_GOAL_TOLERANCE = 1e-5   # float32 rounding of a value computed at the boundary
 
 
 # --- numerics -------------------------------------------------------------------------
@@ -160,39 +166,20 @@ def command(action, v_max: float, omega_max: float) -> tuple[float, float]:
     """The env's action mapping: v = (a0 + 1)/2 · v_max, ω = a1 · ω_max (a clipped to [-1, 1])."""
     if len(action) != 2:
         raise ValueError(f"action must be (a_v, a_omega), got {len(action)} values")
-    a0, a1 = (min(max(float(a), -1.0), 1.0) for a in action)  # NaN stays NaN
+    if not all(math.isfinite(float(a)) for a in action):
+        raise FloatingPointError(f"action {list(action)} is not finite: no command for it")
+    a0, a1 = (min(max(float(a), -1.0), 1.0) for a in action)
     return (a0 + 1.0) * 0.5 * v_max, a1 * omega_max
 
 
 # --- loading --------------------------------------------------------------------------
 
-def _read(path):
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"policy file {path!r} does not exist; write one with `gtrl export`")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (zipfile.BadZipFile, OSError, ValueError) as e:
-        raise ValueError(f"{path!r} is not a gtrl policy export (.npz): {e}") from None
-    if META_KEY not in arrays:
-        raise ValueError(f"{path!r} has no {META_KEY!r} entry: not a file written by `gtrl export`")
-    try:
-        meta = json.loads(arrays.pop(META_KEY).tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path!r}: unreadable {META_KEY!r} metadata ({e})") from None
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path!r} is not a {FORMAT} file (format={meta.get('format')!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path!r} has format version {meta.get('format_version')!r}; this "
-                         f"runtime reads version {FORMAT_VERSION}: re-export it with this version "
-                         f"of `gtrl export` (or use the matching runtime)")
-    return meta, arrays
-
-
 def load(path) -> "Policy":
-    """Load a policy written by `gtrl export` (ValueError if it is not one)."""
-    meta, arrays = _read(path)
+    """Load a policy written by `gtrl export`. Raises `policy_file.PolicyFileError` (a
+    ValueError) if it is not one, if any weight's shape disagrees with its metadata, or if
+    any weight is NaN/inf."""
+    meta, arrays = policy_file.read(path)
+    policy_file.validate(meta, arrays, repr(os.fspath(path)))
     return Policy(meta, arrays)
 
 
@@ -349,6 +336,12 @@ class Policy:
             raise ValueError(f"goal must be (d̂, Δφ̂) of shape (2,), got {goal.shape}")
         if not np.isfinite(goal).all():
             raise ValueError(f"goal {goal} is not finite: refusing to act on it")
+        for value, (low, high), name in zip(goal, GOAL_RANGE, ("d_hat", "dphi_hat")):
+            if not low - _GOAL_TOLERANCE <= value <= high + _GOAL_TOLERANCE:
+                raise ValueError(f"goal {goal.tolist()}: {name} = {value:g} lies outside "
+                                 f"[{low:g}, {high:g}]; pass the normalised goal state "
+                                 f"goal_state(pose, goal_xy) (gtrl_jax.robot), not metres "
+                                 f"or radians")
         return image, goal
 
     def _patches(self, image):
@@ -418,8 +411,12 @@ class Policy:
             x = self._encode_transformer(image, goal)
         for w, b in self.actor_hidden:
             x = np.maximum(x @ w + b, 0.0)
-        return np.tanh(x @ self.mean_w + self.mean_b).astype(np.float32)
+        action = np.tanh(x @ self.mean_w + self.mean_b).astype(np.float32)
+        if not (np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1.0)):
+            raise FloatingPointError(f"the policy produced a non-finite action {action}: "
+                                     f"refusing to return it (stop the robot)")
+        return action
 
     def act(self, image_stack, goal) -> tuple[float, float]:
-        """(v m/s, ω rad/s) for one observation."""
+        """(v m/s, ω rad/s) for one observation; always finite and within ±(v_max, ω_max)."""
         return command(self.act_normalized(image_stack, goal), self.v_max, self.omega_max)

@@ -5,7 +5,8 @@
 - `FrameStacker`: keeps the K most recent frames, newest in the last channels; the first frame
   after `reset()` is repeated K times, exactly as the simulator does at episode start.
 - `RobotLoop`: calls user callables at a fixed rate and sends zero velocity when the inputs are
-  stale or anything raises, so a robot never keeps driving on an old command.
+  stale, anything raises, or the policy's command is not finite or outside the export's action
+  range, so a robot never keeps driving on an old or a nonsensical command.
 """
 from __future__ import annotations
 
@@ -124,6 +125,9 @@ class RobotLoop:
         self.stacker = FrameStacker(meta["image_height"], meta["image_width"],
                                     meta["channels"], meta["frames"])
         self.lam = meta["goal_lambda"]
+        # Commands outside the export's action mapping are refused (with float slack).
+        self.v_max = float(meta.get("v_max", math.inf)) * (1 + 1e-6)
+        self.omega_max = float(meta.get("omega_max", math.inf)) * (1 + 1e-6)
 
     def tick(self) -> tuple[float, float]:
         """One decision; returns the (v, ω) that was sent."""
@@ -136,6 +140,10 @@ class RobotLoop:
                                    f"pose {now - t_pose:.3f}s old")
             stack = self.stacker.push(frame)
             v, omega = self.policy.act(stack, goal_state(pose, self.goal_xy, self.lam))
+            v, omega = float(v), float(omega)
+            if not (0.0 <= v <= self.v_max and abs(omega) <= self.omega_max):  # NaN fails too
+                raise FloatingPointError(f"policy command (v={v}, omega={omega}) is not finite "
+                                         f"or outside [0, {self.v_max}] x ±{self.omega_max}")
         except Exception as e:  # noqa: BLE001 — any failure must stop the robot
             v, omega = 0.0, 0.0
             if self.on_error is not None:

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from gtrl_jax import inference
+from gtrl_jax import inference, policy_file
 from gtrl_jax.errors import GTRLError
 from gtrl_jax.export import JaxPolicy, export_policy
 from gtrl_jax.model_config import ModelConfig
@@ -94,7 +94,7 @@ def test_runtime_folds_hold_for_perturbed_weights(variant, tmp_path):
 def test_meta_round_trip(exported):
     cfg, _, path = exported
     meta = inference.load(path).meta
-    assert meta["format_version"] == inference.FORMAT_VERSION
+    assert meta["format_version"] == policy_file.FORMAT_VERSION
     assert meta["model"]["encoder"] == cfg.encoder and meta["frames"] == cfg.frames
     assert meta["goal_lambda"] == 15.0 and meta["source"] == "test"
 

@@ -209,24 +209,14 @@ def load_pretrained(path, model_cfg, template: dict) -> dict:
     expected structure and shapes.
     """
     import dataclasses
-    import json
-    import zipfile
 
-    from gtrl_jax import inference
+    from gtrl_jax import policy_file
 
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise GTRLError(f"--init file {path!r} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-        meta = json.loads(arrays.pop(inference.META_KEY).tobytes().decode("utf-8"))
-    except (zipfile.BadZipFile, OSError, ValueError, KeyError, UnicodeDecodeError) as e:
-        raise GTRLError(f"--init file {path!r} is not a gtrl policy export (.npz with "
-                        f"'{inference.META_KEY}'): {type(e).__name__}: {e}") from None
-    if meta.get("format") != inference.FORMAT:
-        raise GTRLError(f"--init file {path!r} has format {meta.get('format')!r}, expected "
-                        f"{inference.FORMAT!r}")
+        meta, arrays = policy_file.read(path)
+        policy_file.check_finite(arrays, f"--init file {os.fspath(path)!r}")
+    except policy_file.PolicyFileError as e:
+        raise GTRLError(f"--init: {e}") from None
     saved_model = meta.get("model", {})
     current = dataclasses.asdict(model_cfg)
     diffs = [f"{k}: file {saved_model.get(k)!r} vs run {v!r}" for k, v in current.items()

@@ -247,8 +247,6 @@ def _write_curve(out: pathlib.Path, rows: list[dict]) -> None:
 
 def load_bc_policy(path):
     """(policy object with deterministic_action, params, ModelConfig) from policy.npz or cil.npz."""
-    import zipfile
-
     import jax
     import jax.numpy as jnp
 
@@ -258,22 +256,19 @@ def load_bc_policy(path):
         if not found:
             raise GTRLError(f"{path} holds neither policy.npz nor cil.npz; run `gtrl pretrain` first")
         path = os.path.join(path, found[0])
-    if not os.path.isfile(path):
-        raise GTRLError(f"policy file {path!r} does not exist")
+    from gtrl_jax import policy_file
     try:
-        with np.load(path, allow_pickle=False) as data:
-            meta = json.loads(data["__meta__"].tobytes().decode("utf-8"))
-    except (zipfile.BadZipFile, OSError, ValueError, KeyError, UnicodeDecodeError) as e:
-        raise GTRLError(f"{path!r} is not a gtrl policy file: {type(e).__name__}: {e}") from None
-    if meta.get("format") == "gtrl-cil":
+        meta, _ = policy_file.read(path, formats=(policy_file.FORMAT, policy_file.CIL_FORMAT))
+    except policy_file.PolicyFileError as e:
+        raise GTRLError(str(e)) from None
+    if meta["format"] == policy_file.CIL_FORMAT:
         from gtrl_jax import cil
         params, model_cfg, _ = cil.load(path)
         return cil.CILPolicy(model_cfg), params, model_cfg
     from gtrl_jax.networks import make_networks
     from train.checkpoint import load_pretrained
 
-    model_cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v
-                               for k, v in meta.get("model", {}).items()})
+    model_cfg = ModelConfig(**policy_file.model_fields(meta))
     nets = make_networks(model_cfg)
     template = jax.eval_shape(nets.init, jax.random.PRNGKey(0))
     params = load_pretrained(path, model_cfg, template)

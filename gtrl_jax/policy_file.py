@@ -1,0 +1,236 @@
+"""The policy file: one `.npz` of float32 arrays plus a `__meta__` JSON entry (numpy + stdlib).
+
+Every reader and writer of exported policies goes through this module: the robot runtime
+(`gtrl_jax.inference`), `gtrl export`, `gtrl train --init`, imitation pre-training and the
+MultiModal-CIL baseline. A file holds
+
+- one float32 array per parameter under its '/'-joined Flax name
+  ('encoder/block_0/qkv/kernel', 'actor/mean/bias', 'cil/conv_0/kernel', ...);
+- `__meta__`: UTF-8 JSON bytes (a uint8 array) with `format` ("gtrl-policy" for an actor,
+  "gtrl-cil" for the CIL baseline) and `format_version`, the full model config under `model`
+  (image geometry included), the image size, channels and frame stack, the goal normaliser λ,
+  the action mapping (v_max, ω_max) and the source.
+
+`read` checks the container and the metadata; `validate` checks every actor parameter's shape
+against what the metadata's model needs (`expected_shapes`) and that every weight is finite, so
+a bad file fails at load with one `PolicyFileError` (a ValueError) naming what is wrong, never
+at the first `act`. `write` is atomic (temp file + rename) with the umask's file mode.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+
+import numpy as np
+
+FORMAT = "gtrl-policy"
+CIL_FORMAT = "gtrl-cil"
+FORMAT_VERSION = 1
+META_KEY = "__meta__"
+# Model-config fields that are tuples (JSON stores lists).
+_TUPLE_FIELDS = ("grid", "conv_channels", "actor_hidden", "critic_hidden")
+
+
+class PolicyFileError(ValueError):
+    """A policy file that cannot be used: missing, truncated, of another format, or with
+    weights that do not fit its metadata. The message says which."""
+
+
+# --- reading ----------------------------------------------------------------------------
+
+def read(path, formats: tuple[str, ...] = (FORMAT,)) -> tuple[dict, dict]:
+    """(meta, {name: array}) of a policy file whose format is one of `formats`."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise PolicyFileError(f"{path!r} is a folder, not a policy file (.npz)")
+    if not os.path.isfile(path):
+        raise PolicyFileError(f"policy file {path!r} does not exist; write one with `gtrl export`")
+    if os.path.getsize(path) == 0:
+        raise PolicyFileError(f"policy file {path!r} is empty (0 bytes): an interrupted copy? "
+                              f"export it again")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise PolicyFileError(f"{path!r} is not a gtrl policy file (.npz): "
+                              f"{type(e).__name__}: {e}") from None
+    if META_KEY not in arrays:
+        raise PolicyFileError(f"{path!r} has no {META_KEY!r} entry: not a file written by "
+                              f"`gtrl export`")
+    try:
+        meta = json.loads(arrays.pop(META_KEY).tobytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise PolicyFileError(f"{path!r}: unreadable {META_KEY!r} metadata ({e})") from None
+    if not isinstance(meta, dict):
+        raise PolicyFileError(f"{path!r}: {META_KEY!r} is not a JSON object")
+    if meta.get("format") not in formats:
+        raise PolicyFileError(f"{path!r} is not a {' or '.join(formats)} file "
+                              f"(format={meta.get('format')!r})")
+    version = meta.get("format_version", FORMAT_VERSION if meta["format"] == CIL_FORMAT else None)
+    if version != FORMAT_VERSION:
+        raise PolicyFileError(f"{path!r} has format version {version!r}; this version of gtrl "
+                              f"reads version {FORMAT_VERSION}: export it again with this version")
+    if not isinstance(meta.get("model"), dict):
+        raise PolicyFileError(f"{path!r}: the metadata has no 'model' entry (the network "
+                              f"config); the file is damaged or was not written by gtrl")
+    return meta, arrays
+
+
+def model_fields(meta: dict) -> dict:
+    """The metadata's model config with JSON lists turned back into tuples."""
+    return {k: tuple(v) if k in _TUPLE_FIELDS and isinstance(v, list) else v
+            for k, v in meta["model"].items()}
+
+
+# --- what an actor file must hold ---------------------------------------------------------
+
+def _linear(name: str, n_in: int, n_out: int, bias: bool = True) -> dict:
+    out = {f"{name}/kernel": (n_in, n_out)}
+    if bias:
+        out[f"{name}/bias"] = (n_out,)
+    return out
+
+
+def _norm(name: str, dim: int) -> dict:
+    return {f"{name}/scale": (dim,), f"{name}/bias": (dim,)}
+
+
+def expected_shapes(meta: dict) -> dict[str, tuple[int, ...]]:
+    """Shape of every actor parameter ('encoder/...', 'actor/...') that the metadata's model
+    needs: the Flax modules of gtrl_jax/encoders.py and networks.py, written out."""
+    m = model_fields(meta)
+    try:
+        kind, d, goal_dim = m["encoder"], int(m["dim"]), int(m["goal_dim"])
+        h, w = int(meta["image_height"]), int(meta["image_width"])
+        in_ch = int(meta["channels"]) * int(meta["frames"])
+        rows, cols = m["grid"]
+        shapes: dict[str, tuple[int, ...]] = {}
+        if kind in ("got", "vit"):
+            patches = rows * cols
+            patch_dim = (h // rows) * (w // cols) * in_ch
+            inner = m["heads"] * m["head_dim"]
+            shapes.update(_linear("encoder/patch_embed", patch_dim, d))
+            if kind == "got":
+                shapes.update(_linear("encoder/goal_token", goal_dim, d))
+                shapes["encoder/pos_embed"] = (1 + patches, d)
+            else:
+                cls = m["vit_pool"] == "cls"
+                if cls:
+                    shapes["encoder/cls_token"] = (d,)
+                if m["vit_posemb"] == "learned":
+                    shapes["encoder/pos_embed"] = (patches + cls, d)
+            for i in range(m["blocks"]):
+                b = f"encoder/block_{i}"
+                shapes.update(_norm(f"{b}/ln1", d))
+                shapes.update(_linear(f"{b}/qkv", d, 3 * inner, bias=False))
+                shapes.update(_linear(f"{b}/out", inner, d))
+                shapes.update(_norm(f"{b}/ln2", d))
+                shapes.update(_linear(f"{b}/mlp_in", d, m["mlp_dim"]))
+                shapes.update(_linear(f"{b}/mlp_out", m["mlp_dim"], d))
+            shapes.update(_norm("encoder/ln_out", d))
+            latent = d
+        elif kind == "convnet":
+            k, c = m["conv_kernel"], in_ch
+            for i, out in enumerate(m["conv_channels"]):
+                shapes[f"encoder/conv_{i}/kernel"] = (k, k, c, out)
+                shapes[f"encoder/conv_{i}/bias"] = (out,)
+                c = out
+            latent = c
+        else:
+            raise PolicyFileError(f"unknown encoder {kind!r} in the policy metadata")
+        if kind != "got":
+            shapes.update(_linear("encoder/goal_embed", goal_dim, m["goal_embed_dim"]))
+            latent += m["goal_embed_dim"]
+        width = latent
+        for i, hidden in enumerate(m["actor_hidden"]):
+            shapes.update(_linear(f"actor/hidden_{i}", width, hidden))
+            width = hidden
+        shapes.update(_linear("actor/mean", width, m["action_dim"]))
+        shapes.update(_linear("actor/log_std", width, m["action_dim"]))
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, PolicyFileError):
+            raise
+        raise PolicyFileError(f"the policy metadata is incomplete or malformed "
+                              f"({type(e).__name__}: {e})") from None
+    return shapes
+
+
+def validate(meta: dict, arrays: dict, source: str = "policy file") -> None:
+    """PolicyFileError unless every parameter the model needs is there, of the right shape,
+    floating point and finite (extra arrays are refused too: they mean another model)."""
+    want = expected_shapes(meta)
+    for name, shape in want.items():
+        if name not in arrays:
+            raise PolicyFileError(f"{source}: parameter {name!r} is missing (expected shape "
+                                  f"{shape} for the model in its metadata)")
+        have = tuple(arrays[name].shape)
+        if have != shape:
+            raise PolicyFileError(f"{source}: parameter {name!r} has shape {have}, expected "
+                                  f"{shape} for the model in its metadata (image "
+                                  f"{meta.get('image_height')}x{meta.get('image_width')}, "
+                                  f"encoder {meta['model'].get('encoder')!r})")
+    extra = sorted(set(arrays) - set(want))
+    if extra:
+        raise PolicyFileError(f"{source}: unexpected parameter(s) {extra[:4]} for the model in "
+                              f"its metadata: the weights belong to another model")
+    check_finite(arrays, source)
+
+
+def check_finite(arrays: dict, source: str = "policy file") -> None:
+    """PolicyFileError unless every array is floating point and finite."""
+    for name, value in arrays.items():
+        if not np.issubdtype(value.dtype, np.floating):
+            raise PolicyFileError(f"{source}: parameter {name!r} has dtype {value.dtype}, "
+                                  f"expected float32")
+        if not np.all(np.isfinite(value)):
+            raise PolicyFileError(f"{source}: parameter {name!r} holds NaN or inf weights: "
+                                  f"refusing to load a policy that would send non-finite "
+                                  f"commands")
+
+
+# --- writing ----------------------------------------------------------------------------
+
+def umask_mode() -> int:
+    """The mode a plain `open(path, 'w')` would give a new file (0o666 minus the umask):
+    mkstemp's 0o600 would hide a policy from a robot service running as another user."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def write_atomic(path, write, suffix: str = "") -> None:
+    """Call `write(file)` on a temp file beside `path`, fsync, chmod to the umask's mode and
+    rename over `path`: a crash never leaves half a file, and a failure leaves `path` as it was."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise PolicyFileError(f"{path!r} is a folder; name a file to write")
+    if not os.path.isdir(folder):
+        raise PolicyFileError(f"output folder {folder!r} does not exist; create it first")
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, umask_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write(path, arrays: dict, meta: dict) -> None:
+    """Write float32 `arrays` and `meta` as a policy file at `path` (atomic, umask mode)."""
+    check_finite(arrays, f"refusing to write {os.fspath(path)!r}")
+    payload = {k: np.asarray(v, np.float32) for k, v in arrays.items()}
+    payload[META_KEY] = np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)
+    write_atomic(path, lambda f: np.savez(f, **payload), suffix=".npz")
+
+
+__all__ = ["FORMAT", "CIL_FORMAT", "FORMAT_VERSION", "META_KEY", "PolicyFileError", "read",
+           "model_fields", "expected_shapes", "validate", "check_finite", "umask_mode",
+           "write_atomic", "write"]
