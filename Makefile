@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test venv clean
+.PHONY: demo test test-quick venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -15,7 +15,10 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest --durations=15
+
+test-quick: $(STAMP)
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -m "not slow" --durations=10
 
 demo: $(STAMP)
 	JAX_PLATFORMS=cpu $(BIN)/gtrl demo --out runs/demo

@@ -7,15 +7,17 @@
 #   bash bench/gpu_all.sh                         # on the GPU machine, from the repository root
 #   STEPS="train env" TRAIN_CAP=200 ENV_ARGS="--n-envs 4096 ..." bash bench/gpu_all.sh
 #
-# env throughput (issue 2) -> training throughput (issue 4) -> GTRL vs vanilla on lab (issue 6).
+# Steps: env (env throughput), train (training throughput), gvv (GTRL vs vanilla on lab),
+# profile (XLA cost analysis + device-kernel trace of the SAC update).
 set -u
 OUT=${OUT:-/tmp/gpu_all}
 STAGE=$(mktemp -d)
 STEPS=${STEPS:-env train gvv}
 ENV_ARGS=${ENV_ARGS:---n-envs 1 64 1024 4096 --sizes 160x120 80x60 --raycasters analytic mjx \
---steps 20 --breakdown --mjx-max-envs 1024 --max-seconds 90}
+--steps 20 --repeats 3 --breakdown --mjx-max-envs 1024 --max-seconds 90}
 TRAIN_ARGS=${TRAIN_ARGS:---seeds 1,5,32 --layouts shared,separate --paper-steps 2000 --budget-s 150}
 GVV_ARGS=${GVV_ARGS:---total-steps 5000 --budget-s 170}
+PROFILE_ARGS=${PROFILE_ARGS:---preset paper --seeds 1,5 --trace}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 { nvidia-smi -L; python3 -c "import jax; print('jax', jax.__version__, jax.devices())"; } \
@@ -35,12 +37,14 @@ step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $STAGE/NAM
 # shellcheck disable=SC2086  # the *_ARGS are word lists
 for s in $STEPS; do
   case $s in
-    env) step env "${ENV_CAP:-150}" python3 bench/env_throughput.py $ENV_ARGS \
+    env) step env "${ENV_CAP:-150}" python3 -m train.cli bench-env $ENV_ARGS \
            --json "$STAGE/env_throughput_gpu.json" ;;
     train) step train "${TRAIN_CAP:-240}" python3 bench/train_throughput.py $TRAIN_ARGS \
              --out "$STAGE/train_throughput.json" ;;
     gvv) step gvv "${GVV_CAP:-230}" python3 bench/gtrl_vs_vanilla.py --out "$STAGE/gvv" $GVV_ARGS ;;
-    *) echo "unknown step $s (env, train, gvv)" | tee -a "$OUT/summary.txt" ;;
+    profile) step profile "${PROFILE_CAP:-200}" python3 bench/profile_train.py $PROFILE_ARGS \
+               --out "$STAGE/profile_train.json" ;;
+    *) echo "unknown step $s (env, train, gvv, profile)" | tee -a "$OUT/summary.txt" ;;
   esac
 done
 true

@@ -25,8 +25,6 @@ import pathlib
 import sys
 import time
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -47,14 +45,14 @@ def main() -> int:
 
     import jax
 
-    from envs.expert import Expert, evaluate_expert
+    from envs.expert import Expert
     from envs.nav_env import make_env
-    from gtrl_jax import demos as demos_io
-    from train import config as tc
+    from eval.evaluate import evaluate_expert, evaluate_imitation, evaluate_run
+    from train import demos as demos_io
     from train import pretrain as pt
-    from train.commands.collect import collect
-    from train.commands.eval import evaluate_run
-    from train.commands.train import train
+    from train import train_config as tc
+    from train.demos import collect
+    from train.run import train
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -77,7 +75,7 @@ def main() -> int:
     base = tc.build(tc.preset(args.preset), {"world": args.world, "seeds": args.seeds,
                                          "total_steps": args.total_steps,
                                          "chunk_steps": args.chunk_steps, "progress": False})
-    env = make_env(tc.resolve_world(args.world), base.env)
+    env = make_env(args.world, base.env)
     expert = Expert(env)
     print(f"gtrl_vs_vanilla on {res['device']}: {args.preset} preset, world {args.world}", flush=True)
     es, ep = args.eval_seeds, args.eval_episodes
@@ -102,8 +100,8 @@ def main() -> int:
     res["pretrain"] = phase("pretrain", do_pretrain)
     policy = out / "pretrain" / "policy.npz"
 
-    res["bc"] = phase("bc", lambda: pt.evaluate_bc(policy, args.world, base.env, es, ep)["summary"]
-                      if policy.is_file() else None)
+    res["bc"] = phase("bc", lambda: evaluate_imitation(policy, args.world, base.env, es, ep)
+                      ["summary"] if policy.is_file() else None)
     runs = {"gtrl": out / "runs" / "gtrl", "vanilla": out / "runs" / "vanilla"}
     # As `gtrl train --init`: no uniform-random warm-up, the pre-trained policy acts from step 0.
     gtrl_cfg = dataclasses.replace(base, random_steps=0)

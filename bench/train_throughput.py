@@ -25,8 +25,6 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 
 def _now():
     return time.perf_counter()
@@ -51,7 +49,7 @@ def _time_chunks(prog, state, chunks: int):
 
 
 def bench_env(cfg, seeds: int, chunks: int) -> dict:
-    from train import config as tc
+    from train import train_config as tc
     from train import loop
     c = tc.build(cfg, {"seeds": seeds, "updates_per_step": 0})
     prog = loop.get_program(c)
@@ -66,14 +64,14 @@ def bench_updates(cfg, seeds: int, layout: str, updates: int, repeats: int) -> d
     import jax
     import jax.numpy as jnp
 
-    from train import config as tc
+    from train import train_config as tc
     from train import loop
     c = tc.build(cfg, {"seeds": seeds, "updates_per_step": updates}, model={"critic_layout": layout})
     prog = loop.get_program(c)
     state = prog.init()
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     allowed = jnp.ones((seeds,), bool)
-    fn = jax.jit(jax.vmap(prog._updates))
+    fn = jax.jit(jax.vmap(prog.sac_updates))
     t0 = _now()
     agent, _ = fn(state.agent, state.replay, keys, allowed)
     _block(agent)
@@ -89,7 +87,7 @@ def bench_updates(cfg, seeds: int, layout: str, updates: int, repeats: int) -> d
 
 
 def bench_fast(chunks: int) -> dict:
-    from train import config as tc
+    from train import train_config as tc
     from train import loop
     c = tc.preset("fast")
     prog = loop.get_program(c)
@@ -106,7 +104,7 @@ def bench_fast(chunks: int) -> dict:
 def bench_paper(seeds: int, steps: int) -> dict:
     import numpy as np
 
-    from train import config as tc
+    from train import train_config as tc
     from train import loop
     base = tc.preset("paper")
     c = tc.build(base, {"seeds": seeds, "total_steps": steps, "progress": False})
@@ -175,7 +173,7 @@ def main(argv=None) -> int:
 
     import jax
 
-    from train import config as tc
+    from train import train_config as tc
 
     t_start = _now()
     seeds_list = [int(s) for s in args.seeds.split(",") if s]

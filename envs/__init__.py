@@ -13,7 +13,8 @@ import importlib
 
 _EXPORTS = {
     "World": "envs.world", "Box": "envs.world", "Cylinder": "envs.world",
-    "load_world": "envs.world", "world_arrays": "envs.world", "BUILTIN_WORLDS": "envs.world",
+    "load_world": "envs.world_catalog", "world_arrays": "envs.world",
+    "BUILTIN_WORLDS": "envs.world_catalog",
     "EnvConfig": "envs.env_config", "default_config": "envs.env_config",
     "NavEnv": "envs.nav_env", "State": "envs.nav_env", "make_env": "envs.nav_env",
     "AutoReset": "envs.wrappers", "VmapWrapper": "envs.wrappers",

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 
 @dataclasses.dataclass(frozen=True)

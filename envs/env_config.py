@@ -1,12 +1,12 @@
-"""EnvConfig: every number of the navigation env (defaults from ../shared/REFERENCE.md)."""
+"""EnvConfig: every number of the navigation env (defaults from docs/REFERENCE.md)."""
 from __future__ import annotations
 
 import dataclasses
 import math
 from typing import Literal
 
-from gtrl_jax import configs
-from gtrl_jax.configs import check
+from gtrl_common import dataclass_flags
+from gtrl_common.errors import check
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,5 +119,5 @@ class EnvConfig:
 
 
 def default_config(**overrides) -> EnvConfig:
-    """EnvConfig with the REFERENCE.md defaults, plus any field overrides (GTRLError on typos)."""
-    return configs.replace(EnvConfig(), **overrides) if overrides else EnvConfig()
+    """EnvConfig with the docs/REFERENCE.md defaults, plus any field overrides (GTRLError on typos)."""
+    return dataclass_flags.replace(EnvConfig(), **overrides) if overrides else EnvConfig()

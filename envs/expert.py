@@ -31,8 +31,8 @@ import math
 
 import numpy as np
 
-from gtrl_jax.configs import check
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import check
+from gtrl_common.errors import GTRLError
 
 def _jax():
     """(jax, jax.numpy), imported on first use: `gtrl --help` builds ExpertConfig's flags without jax."""
@@ -293,26 +293,4 @@ def _to_uint8(image):
     return jnp.clip(jnp.round(image * 255.0), 0, 255).astype(jnp.uint8)
 
 
-def evaluate_expert(env, expert: Expert, world: str, num_seeds: int = 20, episodes: int = 50,
-                    batch: int = 250, jit_options: dict | None = None) -> dict:
-    """The expert on the fixed evaluation set of eval/protocol.py (same start/goal pairs).
-
-    Episodes run `batch` at a time (the last batch is padded, so one compilation serves all)."""
-    jax, jnp = _jax()
-    from eval import protocol
-
-    keys = protocol.evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
-    n = keys.shape[0]
-    batch = max(1, min(batch, n))
-    pad = -n % batch
-    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, axis=0)]) if pad else keys
-    run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps), **(jit_options or {}))
-    parts = [jax.tree_util.tree_map(np.asarray, run(keys[i:i + batch]))
-             for i in range(0, keys.shape[0], batch)]
-    out = {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
-    rows = protocol.summarise(out, num_seeds, episodes, env.config.dt)
-    return {"world": world, "num_seeds": num_seeds, "episodes_per_seed": episodes,
-            "per_seed": rows, "summary": protocol.aggregate(rows)}
-
-
-__all__ = ["ExpertConfig", "Expert", "cell_costs", "noisy_action", "rollout", "evaluate_expert"]
+__all__ = ["ExpertConfig", "Expert", "cell_costs", "noisy_action", "rollout"]

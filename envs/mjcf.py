@@ -82,7 +82,7 @@ def world_to_mjcf(world: World, timestep: float, footprint: tuple[float, float])
 def build_model(world: World, timestep: float, footprint: tuple[float, float]):
     """(mujoco.MjModel, mjx.Model, robot body id) for `world`."""
     import mujoco
-    from mujoco import mjx
+    from envs.mjx_import import mjx
 
     mj_model = mujoco.MjModel.from_xml_string(world_to_mjcf(world, timestep, footprint))
     robot_body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "robot")

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from flax import struct
-from mujoco import mjx
+from envs.mjx_import import mjx
 
 from envs.camera import FisheyeCamera
 from envs.collision import footprint_clearance
@@ -29,9 +29,10 @@ from envs.mjcf import build_model
 from envs.raycast import Renderer
 from envs.reward import goal_state, reward, wrap_angle
 from envs.sampling import EpisodeSampler
-from envs.world import World, load_world, world_arrays
-from gtrl_jax import configs
-from gtrl_jax.errors import GTRLError
+from envs.world import World, world_arrays
+from envs.world_catalog import load_world
+from gtrl_common import dataclass_flags
+from gtrl_common.errors import GTRLError
 
 
 @struct.dataclass
@@ -227,7 +228,7 @@ class NavEnv:
 
 def make_env(world: "str | World" = "lab", config: EnvConfig | None = None, **overrides) -> NavEnv:
     """NavEnv for a world name/path/World; `overrides` replace EnvConfig fields by name."""
-    config = configs.replace(config or EnvConfig(), **overrides) if overrides else (config or EnvConfig())
+    config = dataclass_flags.replace(config or EnvConfig(), **overrides) if overrides else (config or EnvConfig())
     return NavEnv(world, config)
 
 

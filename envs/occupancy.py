@@ -14,7 +14,7 @@ import numpy as np
 
 from envs.collision import point_clearance
 from envs.world import World, world_arrays
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,7 +16,7 @@ import numpy as np
 
 from envs.collision import rect_point_sdf, rect_rect_clearance
 from envs.world import Box, Cylinder, World, validate_world
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 WALL_THICKNESS = 0.2
 WALL_RGBA = (0.85, 0.84, 0.80, 1.0)

@@ -39,7 +39,7 @@ import numpy as np
 
 from envs.shading import shade, shading_tables, to_uint8
 from envs.world import WorldArrays
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 _EPS = 1e-9
 _AXIS_TOL = 1e-9  # |yaw - k pi/2| below which a box is treated as axis-aligned
@@ -219,7 +219,7 @@ def cast_mjx(mjx_model: Any, data: Any, robot_body: int, origin, dirs_world):
 
     origin: (3,) camera position; dirs_world: (P, 3) unit directions in the world frame.
     """
-    from mujoco import mjx
+    from envs.mjx_import import mjx
 
     def one(vec):
         return mjx.ray(mjx_model, data, origin, vec, bodyexclude=robot_body)

@@ -23,7 +23,7 @@ import numpy as np
 from envs.collision import footprint_circumradius, footprint_clearance, point_clearance
 from envs.occupancy import largest_free_component, occupancy_grid
 from envs.world import World, world_arrays
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 GRID_RESOLUTION = 0.1  # metres per cell of the sampling grid
 _FALLBACK_YAWS = np.linspace(-math.pi, math.pi, 8, endpoint=False)

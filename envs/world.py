@@ -19,19 +19,14 @@ A world file is JSON:
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
-WORLDS_DIR = Path(__file__).parent / "worlds"
-# every file shipped in envs/worlds/ is a built-in world: lab, office, ...
-BUILTIN_WORLDS = tuple(sorted(p.stem for p in WORLDS_DIR.glob("*.json")))
 DEFAULT_RGBA = (0.6, 0.6, 0.6, 1.0)
 DEFAULT_FLOOR_RGBA = ((0.55, 0.53, 0.50, 1.0), (0.42, 0.40, 0.38, 1.0))
 _EPS = 1e-6
@@ -83,7 +78,7 @@ class World:
         return 1 + len(self.boxes) + len(self.cylinders)
 
     def to_json(self) -> dict:
-        """The JSON-ready dict that `load_world` reads back to an equal World."""
+        """The JSON-ready dict that `world_from_dict` (and `load_world`) reads back to an equal World."""
         return {
             "name": self.name, "description": self.description,
             "bounds": dict(zip(("xmin", "ymin", "xmax", "ymax"), self.bounds)),
@@ -236,38 +231,6 @@ def _check_fields(world: World, source: str) -> None:
     for i, c in enumerate(obj["floor_rgba"]):
         _rgba(c, f"{source}: floor_rgba[{i}]")
     _positive(world.floor_tile, source, "floor_tile")
-
-
-def load_world(spec: "str | os.PathLike | World") -> World:
-    """A World from a built-in name ('lab', 'office', any file in envs/worlds/), 'procedural[:SEED]',
-    a JSON path or a World."""
-    if isinstance(spec, World):
-        return validate_world(spec, f"world {spec.name!r}")
-    if not isinstance(spec, (str, os.PathLike)):
-        raise GTRLError(f"world must be a name, a path or a World, got {type(spec).__name__}")
-    text = os.fspath(spec)
-    if text in BUILTIN_WORLDS:
-        path = WORLDS_DIR / f"{text}.json"
-    elif text == "procedural" or text.startswith("procedural:"):
-        from envs import procedural
-        seed_text = text.partition(":")[2] or "0"
-        try:
-            seed = int(seed_text)
-        except ValueError:
-            raise GTRLError(f"world {text!r}: the seed after 'procedural:' must be an integer") from None
-        return procedural.generate(seed=seed)
-    else:
-        path = Path(text)
-        if not path.is_file():
-            raise GTRLError(f"world {text!r} is neither a built-in world {list(BUILTIN_WORLDS)}, "
-                            f"'procedural[:SEED]', nor an existing JSON file")
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise GTRLError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
-    except OSError as e:
-        raise GTRLError(f"{path}: cannot read the world file ({e.strerror})") from None
-    return world_from_dict(obj, str(path))
 
 
 # ----------------------------------------------------------------------------- arrays

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.rollout import run_episodes
-from gtrl_jax.configs import check
+from gtrl_common.errors import check
 
 EVAL_SEED_BASE = 1_000_003    # keeps evaluation keys away from training seeds 0, 1, 2, ...
 RATES = ("success", "collision", "timeout")

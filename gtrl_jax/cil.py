@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from gtrl_jax import policy_file
 from gtrl_jax.encoders import Conv, Linear, check_observation, dummy_observation
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
 
 FORMAT = policy_file.CIL_FORMAT
@@ -31,11 +31,12 @@ FORMAT = policy_file.CIL_FORMAT
 class CILNet(nn.Module):
     """obs -> action in [-1, 1]^2 (see the module docstring)."""
     cfg: ModelConfig
+    image_shape: tuple[int, int, int]
 
     @nn.compact
     def __call__(self, obs):
         cfg = self.cfg
-        image, goal = check_observation(obs, cfg)
+        image, goal = check_observation(obs, cfg, self.image_shape)
         x = image.astype(jnp.float32) / 255.0
         for i, features in enumerate(cfg.conv_channels):
             x = nn.relu(Conv(features, cfg.conv_kernel, cfg.conv_stride, name=f"conv_{i}")(x))
@@ -53,25 +54,25 @@ class CILNet(nn.Module):
 class CILPolicy:
     """Stateless wrapper with the `init` / `deterministic_action` interface of Networks."""
     config: ModelConfig
+    image_shape: tuple[int, int, int]
 
     @property
     def net(self) -> CILNet:
-        return CILNet(self.config)
+        return CILNet(self.config, tuple(self.image_shape))
 
     def init(self, key) -> dict:
-        return {"cil": self.net.init(key, dummy_observation(self.config))["params"]}
+        return {"cil": self.net.init(key, dummy_observation(self.config, self.image_shape))["params"]}
 
     def deterministic_action(self, params, obs):
         return self.net.apply({"params": params["cil"]}, obs)
 
 
-def save(params, model_cfg: ModelConfig, path, *, v_max: float, omega_max: float,
-         goal_lambda: float) -> None:
-    """Write CIL parameters + meta to `path` (.npz, atomic)."""
+def save(params, model_cfg: ModelConfig, path, camera) -> None:
+    """Write CIL parameters + meta to `path` (a policy file of format 'gtrl-cil', atomic);
+    `camera`: the EnvConfig of the demonstrations (see policy_file.policy_meta)."""
     from gtrl_jax.export import flatten
 
-    meta = {"format": FORMAT, "model": dataclasses.asdict(model_cfg), "v_max": float(v_max),
-            "omega_max": float(omega_max), "goal_lambda": float(goal_lambda)}
+    meta = policy_file.policy_meta(dataclasses.asdict(model_cfg), camera, fmt=FORMAT)
     try:
         policy_file.write(path, flatten(params), meta)
     except policy_file.PolicyFileError as e:
@@ -79,14 +80,15 @@ def save(params, model_cfg: ModelConfig, path, *, v_max: float, omega_max: float
 
 
 def load(path) -> tuple[dict, ModelConfig, dict]:
-    """(params, ModelConfig, meta) from a file written by `save`."""
+    """(params, ModelConfig, meta) from a file written by `save` (the image shape is
+    `policy_file.image_shape(meta)`)."""
     try:
         meta, arrays = policy_file.read(path, formats=(FORMAT,))
         policy_file.check_finite(arrays, repr(str(path)))
     except policy_file.PolicyFileError as e:
         raise GTRLError(str(e)) from None
     cfg = ModelConfig(**policy_file.model_fields(meta))
-    template = CILPolicy(cfg).init(jax.random.PRNGKey(0))
+    template = CILPolicy(cfg, policy_file.image_shape(meta)).init(jax.random.PRNGKey(0))
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []
     for key_path, leaf in flat:

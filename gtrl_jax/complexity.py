@@ -95,11 +95,12 @@ def measure(fn, *args) -> dict[str, float]:
     return {"macs": count_macs(fn, *args), **xla_cost(fn, *args)}
 
 
-def model_complexity(cfg: ModelConfig, seed: int = 0) -> dict:
-    """Parameter counts and per-sample (batch 1) compute of encoder, actor and critic."""
-    nets: Networks = make_networks(cfg)
+def model_complexity(cfg: ModelConfig, image_shape: tuple[int, int, int], seed: int = 0) -> dict:
+    """Parameter counts and per-sample (batch 1) compute of encoder, actor and critic for
+    images of (H, W, C·K) = image_shape."""
+    nets: Networks = make_networks(cfg, image_shape)
     params = nets.init(jax.random.PRNGKey(seed))
-    obs = dummy_observation(cfg, batch=1)
+    obs = dummy_observation(cfg, nets.image_shape, batch=1)
     action = jnp.zeros((1, cfg.action_dim), jnp.float32)
     n = {k: count_params(v) for k, v in params.items()}
     shared = cfg.critic_layout == "shared"
@@ -115,6 +116,7 @@ def model_complexity(cfg: ModelConfig, seed: int = 0) -> dict:
     }
     return {
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+        "image_shape": list(nets.image_shape),
         "params": {
             "encoder": n["encoder"],
             "actor_head": n["actor"],
@@ -130,3 +132,36 @@ def model_complexity(cfg: ModelConfig, seed: int = 0) -> dict:
                        "thop-style tools call FLOPs); flops: XLA cost analysis = 2 per MAC + "
                        "1 per elementwise op; transcendentals counted separately; batch 1"),
     }
+
+
+def _m(x: float) -> str:
+    return f"{x / 1e6:8.3f} M"
+
+
+def format_report(report: dict) -> str:
+    """Human-readable table of `complexity.model_complexity`'s report."""
+    cfg, p, c = report["config"], report["params"], report["per_sample"]
+    h, w, ck = report["image_shape"]
+    lines = [
+        f"model {cfg['encoder']}: image {h}x{w} (HxW) x {ck} channels (frames x colours), "
+        f"grid {cfg['grid'][0]}x{cfg['grid'][1]}, "
+        f"D={cfg['dim']}, {cfg['blocks']} blocks x {cfg['heads']} heads x {cfg['head_dim']}, "
+        f"MLP {cfg['mlp_dim']}, critic layout {cfg['critic_layout']}"
+        + (f" ({cfg['critic_encoder']} critic encoder)" if cfg["critic_layout"] == "separate" else ""),
+        "",
+        f"{'part':<34}{'params':>12}{'MACs':>14}{'XLA FLOPs':>14}",
+    ]
+    rows = [("encoder (obs -> latent)", p["encoder"], c["encoder"]),
+            ("actor (obs -> mean, log_std)", p["actor"], c["actor"]),
+            ("  of which actor head", p["actor_head"], None),
+            ("critic" + (" heads (latent, a -> q1, q2)" if cfg["critic_layout"] == "shared"
+                         else " (obs, a -> q1, q2)"), p["critic"], c["critic"])]
+    for name, n, cost in rows:
+        macs = _m(cost["macs"]) if cost else ""
+        flops = _m(cost["flops"]) if cost else ""
+        lines.append(f"{name:<34}{n:>12,}{macs:>14}{flops:>14}")
+    lines.append(f"{'all trainable parameters':<34}{p['total']:>12,}")
+    lines += ["", "encoder parameters by module:"]
+    lines += [f"  {k:<32}{v:>12,}" for k, v in report["encoder_breakdown"].items()]
+    lines += ["", "per single-sample forward pass; " + report["convention"]]
+    return "\n".join(lines)

@@ -33,8 +33,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from gtrl_jax.errors import GTRLError
-from gtrl_jax.inference import sincos_posemb  # numpy; shared with the robot runtime
+from gtrl_common.errors import GTRLError
+from gtrl_jax.weight_folding import sincos_posemb  # numpy; shared with the robot runtime
 from gtrl_jax.model_config import ModelConfig
 
 __all__ = ["ModelConfig", "GoT", "ViT", "ConvNet", "make_encoder", "check_observation",
@@ -79,8 +79,9 @@ class Conv(nn.Module):
         return y + bias
 
 
-def check_observation(obs, cfg: ModelConfig):
-    """Validate an observation dict against the config; return (image uint8, goal float32).
+def check_observation(obs, cfg: ModelConfig, image_shape: tuple[int, int, int]):
+    """Validate an observation dict against the config and the networks' image shape
+    (H, W, C·K); return (image uint8, goal float32).
 
     Runs at trace time (shapes and dtypes are static), so it costs nothing under jit."""
     if not isinstance(obs, Mapping) or "image" not in obs or "goal" not in obs:
@@ -88,14 +89,14 @@ def check_observation(obs, cfg: ModelConfig):
                         f"'goal' (float (B, {cfg.goal_dim})), got {type(obs).__name__}"
                         + (f" with keys {sorted(obs)}" if isinstance(obs, Mapping) else ""))
     image, goal = obs["image"], obs["goal"]
-    want = (cfg.image_height, cfg.image_width, cfg.in_channels)
+    want = tuple(image_shape)
     if jnp.dtype(image.dtype) != jnp.uint8:
         raise GTRLError(f"observation image must be uint8 raw pixels (the encoder divides by "
                         f"255), got dtype {image.dtype}; do not normalise it beforehand")
     if image.ndim != 4 or tuple(image.shape[1:]) != want:
         raise GTRLError(f"observation image must have shape (B, {want[0]}, {want[1]}, {want[2]}) "
                         f"= (batch, H, W, channels*frames), got {tuple(image.shape)}; add a batch "
-                        f"axis or fix image_height/image_width/channels/frames in ModelConfig")
+                        f"axis, or build the networks for this image shape")
     if not jnp.issubdtype(goal.dtype, jnp.floating):
         raise GTRLError(f"observation goal must be floating point, got dtype {goal.dtype}")
     if goal.ndim != 2 or goal.shape != (image.shape[0], cfg.goal_dim):
@@ -104,22 +105,21 @@ def check_observation(obs, cfg: ModelConfig):
     return image, goal.astype(jnp.float32)
 
 
-def dummy_observation(cfg: ModelConfig, batch: int = 1) -> dict:
-    """Zero observation of the config's shapes (for init and shape inference)."""
-    return {"image": jnp.zeros((batch, cfg.image_height, cfg.image_width, cfg.in_channels),
-                               jnp.uint8),
+def dummy_observation(cfg: ModelConfig, image_shape: tuple[int, int, int], batch: int = 1) -> dict:
+    """Zero observation of images (H, W, C·K) = image_shape (for init and shape inference)."""
+    return {"image": jnp.zeros((batch, *image_shape), jnp.uint8),
             "goal": jnp.zeros((batch, cfg.goal_dim), jnp.float32)}
 
 
-def patchify(image, cfg: ModelConfig):
+def patchify(image, grid: tuple[int, int]):
     """uint8 (B, H, W, C) -> float32 (B, rows*cols, ph*pw*C) in [0, 1], row-major patches."""
-    b = image.shape[0]
-    rows, cols = cfg.grid
-    ph, pw = cfg.patch_size
+    b, h, w, c = image.shape
+    rows, cols = grid
+    ph, pw = h // rows, w // cols
     x = image.astype(jnp.float32) / 255.0
-    x = x.reshape(b, rows, ph, cols, pw, cfg.in_channels)
+    x = x.reshape(b, rows, ph, cols, pw, c)
     x = x.transpose(0, 1, 3, 2, 4, 5)
-    return x.reshape(b, rows * cols, ph * pw * cfg.in_channels)
+    return x.reshape(b, rows * cols, ph * pw * c)
 
 
 def _layer_norm(cfg: ModelConfig, name: str):
@@ -159,13 +159,14 @@ def _run_blocks(cfg: ModelConfig, x):
 class GoT(nn.Module):
     """Goal-guided Transformer: the goal token at index 0 attends over the image patches."""
     cfg: ModelConfig
+    image_shape: tuple[int, int, int]
 
     @nn.compact
     def __call__(self, obs, return_attention: bool = False):
         cfg = self.cfg
-        image, goal = check_observation(obs, cfg)
+        image, goal = check_observation(obs, cfg, self.image_shape)
         goal_token = Linear(cfg.dim, name="goal_token")(goal)[:, None, :]
-        patches = Linear(cfg.dim, name="patch_embed")(patchify(image, cfg))
+        patches = Linear(cfg.dim, name="patch_embed")(patchify(image, cfg.grid))
         pos = self.param("pos_embed", nn.initializers.normal(1.0), (cfg.tokens("got"), cfg.dim))
         x = jnp.concatenate([goal_token, patches], axis=1) + pos
         x, attention = _run_blocks(cfg, x)
@@ -176,12 +177,13 @@ class GoT(nn.Module):
 class ViT(nn.Module):
     """Goal-conditional ViT baseline: class token (or mean pool) readout, goal concatenated after."""
     cfg: ModelConfig
+    image_shape: tuple[int, int, int]
 
     @nn.compact
     def __call__(self, obs, return_attention: bool = False):
         cfg = self.cfg
-        image, goal = check_observation(obs, cfg)
-        x = Linear(cfg.dim, name="patch_embed")(patchify(image, cfg))
+        image, goal = check_observation(obs, cfg, self.image_shape)
+        x = Linear(cfg.dim, name="patch_embed")(patchify(image, cfg.grid))
         if cfg.vit_posemb == "sincos":
             x = x + jnp.asarray(sincos_posemb(*cfg.grid, cfg.dim))
         if cfg.vit_pool == "cls":
@@ -201,13 +203,14 @@ class ViT(nn.Module):
 class ConvNet(nn.Module):
     """The reference CNN: conv(k, s) + ReLU per layer, global average pool, goal concatenated."""
     cfg: ModelConfig
+    image_shape: tuple[int, int, int]
 
     @nn.compact
     def __call__(self, obs, return_attention: bool = False):
         cfg = self.cfg
         if return_attention:
             raise GTRLError("the convnet encoder has no attention; use encoder 'got' or 'vit'")
-        image, goal = check_observation(obs, cfg)
+        image, goal = check_observation(obs, cfg, self.image_shape)
         x = image.astype(jnp.float32) / 255.0
         for i, features in enumerate(cfg.conv_channels):
             x = nn.relu(Conv(features, cfg.conv_kernel, cfg.conv_stride, name=f"conv_{i}")(x))
@@ -219,8 +222,11 @@ class ConvNet(nn.Module):
 _ENCODERS = {"got": GoT, "vit": ViT, "convnet": ConvNet}
 
 
-def make_encoder(cfg: ModelConfig, kind: str | None = None) -> nn.Module:
-    """The Flax encoder of `kind` (default: cfg.encoder); `.apply({'params': p}, obs)`."""
+def make_encoder(cfg: ModelConfig, image_shape: tuple[int, int, int],
+                 kind: str | None = None) -> nn.Module:
+    """The Flax encoder of `kind` (default: cfg.encoder) for images of (H, W, C·K);
+    `.apply({'params': p}, obs)`."""
     kind = cfg.encoder if kind is None else kind
-    cfg.check_encoder(kind)
-    return _ENCODERS[kind](cfg)
+    image_shape = tuple(int(v) for v in image_shape)
+    cfg.check_encoder(kind, image_shape)
+    return _ENCODERS[kind](cfg, image_shape)

@@ -1,9 +1,10 @@
-"""Export an actor (encoder + head) to a plain `.npz` for `gtrl_jax.inference`, and its JAX twin.
+"""Export an actor (encoder + head) to a policy file for `gtrl_jax.inference`, and its JAX twin.
 
-The file holds one float32 array per parameter under its '/'-joined Flax name
-('encoder/block_0/qkv/kernel', 'actor/mean/bias', ...) and a `__meta__` entry: UTF-8 JSON
-with the format name and version, the full ModelConfig, the image size, channels, frame
-stack, goal normaliser λ, the action mapping (v_max, ω_max) and the source checkpoint.
+The file format is gtrl_jax/policy_file.py's: one float32 array per parameter under its
+'/'-joined Flax name ('encoder/block_0/qkv/kernel', 'actor/mean/bias', ...) and a `__meta__`
+entry with the format name and version, the full ModelConfig, the image size, channels,
+frame stack, goal normaliser λ, the action mapping (v_max, ω_max) and the source.
+`train.policies.jax_policy(run_dir)` builds the JAX twin of a run's checkpoint.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import datetime
 import numpy as np
 
 from gtrl_jax import inference, policy_file
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
 
 
@@ -29,40 +30,21 @@ def flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
     return out
 
 
-def policy_meta(model_cfg: ModelConfig, *, v_max: float, omega_max: float, goal_lambda: float,
-                source: str = "") -> dict:
-    """Everything the runtime needs besides the weights."""
-    return {
-        "format": policy_file.FORMAT,
-        "format_version": policy_file.FORMAT_VERSION,
-        "model": dataclasses.asdict(model_cfg),
-        "image_height": model_cfg.image_height,
-        "image_width": model_cfg.image_width,
-        "channels": model_cfg.channels,
-        "frames": model_cfg.frames,
-        "ln_eps": model_cfg.ln_eps,
-        "gelu": "erf" if model_cfg.gelu_exact else "tanh",
-        "goal_lambda": float(goal_lambda),
-        "v_max": float(v_max),
-        "omega_max": float(omega_max),
-        "action_mapping": "v = (a0 + 1) / 2 * v_max; omega = a1 * omega_max",
-        "source": str(source),
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    }
+def export_policy(params, model_cfg: ModelConfig, out_path, camera, source: str = "") -> dict:
+    """Write the actor of `params` ({'encoder', 'actor', ...}) to `out_path`; returns the meta.
 
-
-def export_policy(params, model_cfg: ModelConfig, out_path, *, v_max: float, omega_max: float,
-                  goal_lambda: float, source: str = "") -> dict:
-    """Write the actor of `params` ({'encoder', 'actor', ...}) to `out_path`; returns the meta."""
+    `camera`: the EnvConfig the policy was trained with (its image geometry, action mapping
+    and goal normaliser go into the metadata: what the robot runtime must match)."""
     missing = [k for k in ("encoder", "actor") if k not in params]
     if missing:
         raise GTRLError(f"parameters lack {missing}: export needs the actor's 'encoder' and 'actor'")
-    for name, value in (("v_max", v_max), ("omega_max", omega_max), ("goal_lambda", goal_lambda)):
+    for name in ("v_max", "omega_max", "lambda_goal"):
+        value = getattr(camera, name)
         if not (np.isfinite(value) and value > 0):
             raise GTRLError(f"{name} must be a positive number, got {value!r}")
     arrays = flatten({"encoder": params["encoder"], "actor": params["actor"]})
-    meta = policy_meta(model_cfg, v_max=v_max, omega_max=omega_max, goal_lambda=goal_lambda,
-                       source=source)
+    meta = policy_file.policy_meta(dataclasses.asdict(model_cfg), camera, source=source)
+    meta["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     try:
         policy_file.validate(meta, arrays, "refusing to export")
         policy_file.write(out_path, arrays, meta)
@@ -74,23 +56,16 @@ def export_policy(params, model_cfg: ModelConfig, out_path, *, v_max: float, ome
 class JaxPolicy:
     """The JAX twin of `inference.Policy`: same `act`/`act_normalized`, from live parameters."""
 
-    def __init__(self, params, model_cfg: ModelConfig, *, v_max: float, omega_max: float):
+    def __init__(self, params, model_cfg: ModelConfig, image_shape, *, v_max: float,
+                 omega_max: float):
         import jax
 
         from gtrl_jax.networks import make_networks
 
         self.params, self.model_cfg = params, model_cfg
         self.v_max, self.omega_max = float(v_max), float(omega_max)
-        nets = make_networks(model_cfg)
+        nets = make_networks(model_cfg, image_shape)
         self._act = jax.jit(lambda p, obs: nets.deterministic_action(p, obs)[0])
-
-    @classmethod
-    def from_checkpoint(cls, run_dir, chunk: int | None = None, agent: int = 0) -> "JaxPolicy":
-        """The twin of `gtrl export --run run_dir --seed agent` (newest chunk by default)."""
-        from train.checkpoint import load_agent
-
-        params, cfg, _ = load_agent(run_dir, chunk, agent)
-        return cls(params, cfg.model, v_max=cfg.env.v_max, omega_max=cfg.env.omega_max)
 
     def act_normalized(self, image_stack, goal) -> np.ndarray:
         obs = {"image": np.asarray(image_stack)[None], "goal": np.asarray(goal, np.float32)[None]}

@@ -1,6 +1,6 @@
 """SAC losses (twin critics, target critics, automatic temperature) for both critic layouts.
 
-Conventions (the reference PyTorch code's, see ../shared/REFERENCE.md, with its TD bug fixed):
+Conventions (the reference PyTorch code's, see docs/REFERENCE.md, with its TD bug fixed):
     y       = r + γ (1 − terminal) (min(Q̄1, Q̄2)(s', a') − α log π(a'|s')),  a' ~ π(·|s')
     L_Q     = mean (Q1(s, a) − y)² + mean (Q2(s, a) − y)²
     L_π     = mean (α log π(ã|s) − min(Q1, Q2)(s, ã)),  ã ~ π(·|s)

@@ -2,16 +2,19 @@
 
 It lives apart from the Flax modules so that `gtrl info --help` (and every other `gtrl`
 command, whose parsers are all built at start-up) can list the model flags without
-importing jax/flax. `gtrl_jax.networks` and `gtrl_jax.encoders` re-export it.
-Defaults are the reference code's actor (see ../shared/REFERENCE.md) with the paper's RGB
-160×120 camera.
+importing jax/flax. Defaults are the reference code's actor (docs/REFERENCE.md).
+
+The image geometry is not a model field: the env owns it (EnvConfig image_height,
+image_width, channels, frames) and the networks take the observation's image shape
+(H, W, C·K) when they are built, as Brax's `make_sac_networks(observation_size, ...)`;
+`check_image` says whether a config fits an image shape.
 """
 from __future__ import annotations
 
 import dataclasses
 from typing import Literal
 
-from gtrl_jax.configs import check
+from gtrl_common.errors import check
 
 ENCODERS = ("got", "vit", "convnet")
 
@@ -32,14 +35,6 @@ class ModelConfig:
     encoder: Literal["got", "vit", "convnet"] = "got"
     """Actor-side encoder: got (Goal-guided Transformer), vit (class-token ViT + goal
     concat) or convnet."""
-    image_height: int = 120
-    """Image height H in pixels."""
-    image_width: int = 160
-    """Image width W in pixels."""
-    channels: int = 3
-    """Channels per frame: 3 = RGB, 1 = grey."""
-    frames: int = 4
-    """Frames stacked along the channel axis (newest last): the image has channels*frames channels."""
     grid: tuple[int, int] = (8, 8)
     """Patch grid (rows, cols); H and W must be divisible by it (8x8 at 160x120 -> 15x20 px patches)."""
     dim: int = 32
@@ -98,8 +93,7 @@ class ModelConfig:
               f"vit_pool must be 'cls' or 'mean', got {self.vit_pool!r}")
         check(self.vit_posemb in ("learned", "sincos"),
               f"vit_posemb must be 'learned' or 'sincos', got {self.vit_posemb!r}")
-        for name in ("image_height", "image_width", "channels", "frames", "dim", "heads",
-                     "head_dim", "mlp_dim", "goal_embed_dim", "conv_kernel", "conv_stride",
+        for name in ("dim", "heads", "head_dim", "mlp_dim", "goal_embed_dim", "conv_kernel", "conv_stride",
                      "goal_dim", "action_dim"):
             value = getattr(self, name)
             check(_is_int(value) and value > 0, f"{name} must be a positive integer, got {value!r}")
@@ -112,11 +106,6 @@ class ModelConfig:
                   and all(_is_int(v) and v > 0 for v in value),
                   f"{name} must be a non-empty tuple of positive integers, got {value!r}")
         check(len(self.grid) == 2, f"grid must be (rows, cols), got {self.grid!r}")
-        rows, cols = self.grid
-        check(self.image_height % rows == 0 and self.image_width % cols == 0,
-              f"image {self.image_height}x{self.image_width} (HxW) is not divisible by the patch "
-              f"grid {rows}x{cols} (rows x cols): pick grid rows dividing {self.image_height} and "
-              f"cols dividing {self.image_width}")
         check(isinstance(self.ln_eps, (int, float)) and self.ln_eps > 0,
               f"ln_eps must be > 0, got {self.ln_eps!r}")
         check(self.log_std_min < self.log_std_max,
@@ -124,18 +113,34 @@ class ModelConfig:
         for kind in self.encoder_kinds:
             self.check_encoder(kind)
 
-    def check_encoder(self, kind: str) -> None:
-        """Raise GTRLError unless this config can build an encoder of `kind`."""
+    def check_encoder(self, kind: str, image_shape: tuple[int, int, int] | None = None) -> None:
+        """Raise GTRLError unless this config can build an encoder of `kind` (for images of
+        `image_shape` = (H, W, C·K) when given)."""
         check(kind in ENCODERS, f"unknown encoder {kind!r}; choose one of {ENCODERS}")
         if kind == "vit" and self.vit_posemb == "sincos":
             check(self.dim % 4 == 0 and self.dim >= 8,
                   f"sin-cos position embedding needs dim divisible by 4 and >= 8, got {self.dim}")
+        if image_shape is None:
+            return
+        h, w, _ = image_shape
+        if kind in ("got", "vit"):
+            rows, cols = self.grid
+            check(h % rows == 0 and w % cols == 0,
+                  f"image {h}x{w} (HxW) is not divisible by the patch grid {rows}x{cols} "
+                  f"(rows x cols): pick grid rows dividing {h} and cols dividing {w}")
         if kind == "convnet":
-            h, w = self.conv_feature_size
-            check(h >= 1 and w >= 1,
+            fh, fw = self.conv_feature_size(image_shape)
+            check(fh >= 1 and fw >= 1,
                   f"ConvNet: {len(self.conv_channels)} convs of kernel {self.conv_kernel}, stride "
-                  f"{self.conv_stride} shrink a {self.image_height}x{self.image_width} image to "
-                  f"nothing; use a larger image, fewer conv_channels or a smaller conv_kernel")
+                  f"{self.conv_stride} shrink a {h}x{w} image to nothing; use a larger image, "
+                  f"fewer conv_channels or a smaller conv_kernel")
+
+    def check_image(self, image_shape: tuple[int, int, int]) -> None:
+        """Raise GTRLError unless every encoder of this config fits images of (H, W, C·K)."""
+        check(len(image_shape) == 3 and all(_is_int(v) and v > 0 for v in image_shape),
+              f"image shape must be (H, W, channels*frames) positive integers, got {image_shape!r}")
+        for kind in self.encoder_kinds:
+            self.check_encoder(kind, tuple(image_shape))
 
     @property
     def encoder_kinds(self) -> tuple[str, ...]:
@@ -144,32 +149,24 @@ class ModelConfig:
             return (self.encoder, self.critic_encoder)
         return (self.encoder,)
 
-    @property
-    def in_channels(self) -> int:
-        """Channels of the stacked image: channels * frames."""
-        return self.channels * self.frames
-
-    @property
-    def patch_size(self) -> tuple[int, int]:
-        """(patch height, patch width) in pixels."""
-        return self.image_height // self.grid[0], self.image_width // self.grid[1]
+    def patch_size(self, image_shape) -> tuple[int, int]:
+        """(patch height, patch width) in pixels for images of (H, W, C·K)."""
+        return image_shape[0] // self.grid[0], image_shape[1] // self.grid[1]
 
     @property
     def num_patches(self) -> int:
         return self.grid[0] * self.grid[1]
 
-    @property
-    def patch_dim(self) -> int:
-        """Length of one flattened patch: ph * pw * channels * frames."""
-        ph, pw = self.patch_size
-        return ph * pw * self.in_channels
+    def patch_dim(self, image_shape) -> int:
+        """Length of one flattened patch: ph * pw * C·K."""
+        ph, pw = self.patch_size(image_shape)
+        return ph * pw * image_shape[2]
 
-    @property
-    def conv_feature_size(self) -> tuple[int, int]:
+    def conv_feature_size(self, image_shape) -> tuple[int, int]:
         """(h, w) of the last ConvNet feature map before global average pooling."""
         n = len(self.conv_channels)
-        return (conv_output_size(self.image_height, n, self.conv_kernel, self.conv_stride),
-                conv_output_size(self.image_width, n, self.conv_kernel, self.conv_stride))
+        return (conv_output_size(image_shape[0], n, self.conv_kernel, self.conv_stride),
+                conv_output_size(image_shape[1], n, self.conv_kernel, self.conv_stride))
 
     def tokens(self, kind: str) -> int:
         """Sequence length T of a transformer encoder: goal/class token + patches."""

@@ -1,7 +1,8 @@
 """Actor and twin-critic networks on top of the encoders: the interface training code uses.
 
     from gtrl_jax.networks import ModelConfig, make_networks
-    nets = make_networks(ModelConfig())      # frozen; holds the Flax modules, no parameters
+    nets = make_networks(ModelConfig(), (120, 160, 12))   # config + image (H, W, C·K), e.g.
+                                             # env.observation_size["image"]; no parameters
     params = nets.init(key)                  # {"encoder", "actor", "critic"[, "critic_encoder"]}
     latent = nets.encode(params, obs)        # (B, nets.latent_dim); ViT/ConvNet: goal included
     latent, attn = nets.encode(params, obs, return_attention=True)   # GoT/ViT: per-block
@@ -39,7 +40,7 @@ import jax.numpy as jnp
 
 from gtrl_jax import distributions
 from gtrl_jax.encoders import Linear, dummy_observation, make_encoder
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
 
 __all__ = ["ModelConfig", "Networks", "make_networks", "ActorHead", "TwinCritic"]
@@ -84,6 +85,7 @@ class TwinCritic(nn.Module):
 class Networks:
     """Stateless bundle of the Flax modules; all parameters live in the dict `init` returns."""
     config: ModelConfig
+    image_shape: tuple[int, int, int]
     encoder: nn.Module
     actor_head: ActorHead
     critic_head: TwinCritic
@@ -104,7 +106,7 @@ class Networks:
     def init(self, key) -> dict:
         """Fresh parameters; the same key gives the same parameters."""
         k_enc, k_actor, k_critic, k_cenc = jax.random.split(key, 4)
-        obs = dummy_observation(self.config)
+        obs = dummy_observation(self.config, self.image_shape)
         action = jnp.zeros((1, self.config.action_dim), jnp.float32)
         params = {
             "encoder": self.encoder.init(k_enc, obs)["params"],
@@ -151,11 +153,16 @@ class Networks:
         return distributions.sample(key, mean, log_std)
 
 
-def make_networks(cfg: ModelConfig) -> Networks:
-    """Build the encoder, actor head, twin critic (and the critic's own encoder if separate)."""
+def make_networks(cfg: ModelConfig, image_shape: tuple[int, int, int]) -> Networks:
+    """Build the encoder, actor head, twin critic (and the critic's own encoder if separate)
+    for observations whose image is uint8 (H, W, C·K) = image_shape (the env's
+    `observation_size["image"]`)."""
     if not isinstance(cfg, ModelConfig):
         raise GTRLError(f"make_networks needs a ModelConfig, got {type(cfg).__name__}")
-    critic_encoder = (make_encoder(cfg, cfg.critic_encoder)
+    cfg.check_image(tuple(image_shape))
+    image_shape = tuple(int(v) for v in image_shape)
+    critic_encoder = (make_encoder(cfg, image_shape, cfg.critic_encoder)
                       if cfg.critic_layout == "separate" else None)
-    return Networks(config=cfg, encoder=make_encoder(cfg), actor_head=ActorHead(cfg),
-                    critic_head=TwinCritic(cfg), critic_encoder=critic_encoder)
+    return Networks(config=cfg, image_shape=image_shape, encoder=make_encoder(cfg, image_shape),
+                    actor_head=ActorHead(cfg), critic_head=TwinCritic(cfg),
+                    critic_encoder=critic_encoder)

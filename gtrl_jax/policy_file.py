@@ -31,6 +31,9 @@ FORMAT_VERSION = 1
 META_KEY = "__meta__"
 # Model-config fields that are tuples (JSON stores lists).
 _TUPLE_FIELDS = ("grid", "conv_channels", "actor_hidden", "critic_hidden")
+# The camera geometry, owned by the env, written into `model` too (format version 1 had it
+# there) and at the top level of the metadata.
+IMAGE_FIELDS = ("image_height", "image_width", "channels", "frames")
 
 
 class PolicyFileError(ValueError):
@@ -79,9 +82,30 @@ def read(path, formats: tuple[str, ...] = (FORMAT,)) -> tuple[dict, dict]:
 
 
 def model_fields(meta: dict) -> dict:
-    """The metadata's model config with JSON lists turned back into tuples."""
+    """The metadata's model config (ModelConfig's fields: the camera geometry left out) with
+    JSON lists turned back into tuples."""
     return {k: tuple(v) if k in _TUPLE_FIELDS and isinstance(v, list) else v
-            for k, v in meta["model"].items()}
+            for k, v in meta["model"].items() if k not in IMAGE_FIELDS}
+
+
+def image_shape(meta: dict) -> tuple[int, int, int]:
+    """(H, W, C·K) of the image stacks the policy reads."""
+    return (int(meta["image_height"]), int(meta["image_width"]),
+            int(meta["channels"]) * int(meta["frames"]))
+
+
+def policy_meta(model: dict, camera, fmt: str = FORMAT, source: str = "") -> dict:
+    """The metadata of a new file: `model` the ModelConfig fields; `camera` anything with the
+    env's image_height, image_width, channels, frames, v_max, omega_max and lambda_goal (an
+    EnvConfig) — what the runtime must match."""
+    geometry = {k: int(getattr(camera, k)) for k in IMAGE_FIELDS}
+    return {"format": fmt, "format_version": FORMAT_VERSION, "model": {**model, **geometry},
+            **geometry, "ln_eps": model.get("ln_eps"),
+            "gelu": "erf" if model.get("gelu_exact", True) else "tanh",
+            "goal_lambda": float(camera.lambda_goal), "v_max": float(camera.v_max),
+            "omega_max": float(camera.omega_max),
+            "action_mapping": "v = (a0 + 1) / 2 * v_max; omega = a1 * omega_max",
+            "source": str(source)}
 
 
 # --- what an actor file must hold ---------------------------------------------------------
@@ -231,6 +255,6 @@ def write(path, arrays: dict, meta: dict) -> None:
     write_atomic(path, lambda f: np.savez(f, **payload), suffix=".npz")
 
 
-__all__ = ["FORMAT", "CIL_FORMAT", "FORMAT_VERSION", "META_KEY", "PolicyFileError", "read",
-           "model_fields", "expected_shapes", "validate", "check_finite", "umask_mode",
+__all__ = ["FORMAT", "CIL_FORMAT", "FORMAT_VERSION", "META_KEY", "IMAGE_FIELDS",
+           "PolicyFileError", "read", "model_fields", "image_shape", "policy_meta", "expected_shapes", "validate", "check_finite", "umask_mode",
            "write_atomic", "write"]

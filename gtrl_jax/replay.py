@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gtrl_jax.configs import check
+from gtrl_common.errors import check
 
 
 @struct.dataclass

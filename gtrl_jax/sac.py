@@ -14,7 +14,7 @@ import optax
 from flax import struct
 
 from gtrl_jax import losses
-from gtrl_jax.configs import check
+from gtrl_common.errors import check
 
 
 @dataclasses.dataclass(frozen=True)

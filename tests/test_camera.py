@@ -11,7 +11,7 @@ import pytest
 from envs.camera import FisheyeCamera
 from envs.raycast import Renderer
 from envs.world import Box, World, world_arrays
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 W, H = 128, 96
 RED = (1.0, 0.0, 0.0, 1.0)

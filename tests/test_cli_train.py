@@ -1,11 +1,12 @@
 """`gtrl train` / `gtrl eval` command lines: presets, overrides, bad input -> one error line."""
+import json
 import subprocess
 import sys
 
 import pytest
 
 from train import cli
-from train import config as tc
+from train import train_config as tc
 
 
 def _gtrl(*args):
@@ -33,7 +34,6 @@ def test_unknown_flag_is_an_argparse_error(tmp_path):
     (["--gamma", "1.5"], "gamma must be in [0, 1)"),
     (["--chunk-steps", "101"], "must be a multiple of num_envs"),
     (["--env.image-width", "18"], "not divisible by the patch grid"),
-    (["--model.image-width", "32"], "conflicts with the env's image_width=16"),
     (["--env.channels", "2"], "channels must be 1 (grey) or 3 (RGB)"),
     (["--model.critic-layout", "both"], "invalid choice"),
     (["--init", "/no/such/file.npz"], "does not exist"),
@@ -67,18 +67,18 @@ def test_bad_paths(tmp_path, capsys):
 
 def test_overrides_layer_over_presets():
     from envs.env_config import EnvConfig
-    from gtrl_jax import configs
+    from gtrl_common import dataclass_flags
     from gtrl_jax.model_config import ModelConfig
     parser = cli.build_parser()
     ns = parser.parse_args(["train", "--preset", "smoke", "--out", "x", "--seeds", "3",
                             "--env.image-width", "32", "--env.image-height", "24",
                             "--model.blocks", "2", "--no-progress"])
-    train_kw = configs.overrides(ns, tc.TrainConfig)
-    env_kw = configs.overrides(ns, EnvConfig, prefix="env.")
-    model_kw = configs.overrides(ns, ModelConfig, prefix="model.")
+    train_kw = dataclass_flags.overrides(ns, tc.TrainConfig)
+    env_kw = dataclass_flags.overrides(ns, EnvConfig, prefix="env.")
+    model_kw = dataclass_flags.overrides(ns, ModelConfig, prefix="model.")
     cfg = tc.build(tc.preset(ns.preset), train_kw, env_kw, model_kw)
     assert cfg.seeds == 3 and cfg.progress is False and cfg.model.blocks == 2
-    assert (cfg.env.image_width, cfg.model.image_width, cfg.model.image_height) == (32, 32, 24)
+    assert (cfg.env.image_width, cfg.env.image_height, cfg.image_shape) == (32, 24, (24, 32, 12))
     assert cfg.batch_size == tc.preset("smoke").batch_size        # untouched fields stay
     # JSON round trip of the resolved config (the run folder's config.json)
     assert tc.from_dict(cfg.to_dict()) == cfg
@@ -91,7 +91,7 @@ def test_presets_are_valid_and_paper_matches_reference():
             p.gamma, p.tau, p.updates_per_step, p.total_steps, p.init_alpha) == \
            (1, 32, 20_000, 1e-3, 1e-3, 1e-4, 0.999, 0.005, 1, 100_000, 1.0)
     assert p.resolved_target_entropy == -2.0 and p.env.max_steps == 200
-    assert (p.model.image_width, p.model.image_height, p.model.encoder) == (160, 120, "got")
+    assert (p.env.image_width, p.env.image_height, p.model.encoder) == (160, 120, "got")
     for name, cfg in tc.PRESETS.items():
         assert tc.from_dict(cfg.to_dict()) == cfg, name
 
@@ -103,17 +103,19 @@ def test_help_lists_nested_flags():
         assert flag in text
 
 
+def _printed_config(argv, capsys):
+    assert cli.main(["train", *argv, "--print-config"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
 def test_init_drops_random_warmup_unless_asked(tmp_path, capsys):
-    from train.commands import train as train_cmd
     init = tmp_path / "policy.npz"
-    init.write_bytes(b"x")                     # resolve() only checks that the file exists
-    parser = cli.build_parser()
-    base = ["train", "--preset", "demo", "--init", str(init)]
-    cfg, _ = train_cmd.resolve(parser.parse_args([*base, "--out", str(tmp_path / "a")]))
-    assert tc.preset("demo").random_steps > 0 and cfg.random_steps == 0
-    assert "random_steps 1024 -> 0" in capsys.readouterr().err
-    cfg, _ = train_cmd.resolve(parser.parse_args([*base, "--out", str(tmp_path / "b"),
-                                                  "--random-steps", "64"]))
-    assert cfg.random_steps == 64
-    ns = parser.parse_args(["train", "--preset", "demo", "--out", str(tmp_path / "c")])
-    assert train_cmd.resolve(ns)[0].random_steps == tc.preset("demo").random_steps
+    init.write_bytes(b"x")                     # resolving the flags only checks that it exists
+    base = ["--preset", "demo", "--init", str(init)]
+    cfg = _printed_config([*base, "--out", str(tmp_path / "a")], capsys)
+    assert tc.preset("demo").random_steps > 0 and cfg["random_steps"] == 0
+    cfg = _printed_config([*base, "--out", str(tmp_path / "b"), "--random-steps", "64"], capsys)
+    assert cfg["random_steps"] == 64
+    cfg = _printed_config(["--preset", "demo", "--out", str(tmp_path / "c")], capsys)
+    assert cfg["random_steps"] == tc.preset("demo").random_steps
+    assert not any(tmp_path.glob("[abc]"))     # --print-config creates nothing

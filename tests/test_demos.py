@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gtrl_jax import demos
-from gtrl_jax.errors import GTRLError
+from train import demos
+from gtrl_common.errors import GTRLError
 from train.loop import fast_compile_options
 
 SMALL_ENV = dict(image_width=16, image_height=12, max_steps=30, goal_min_distance=1.0,
@@ -24,7 +24,7 @@ def tiny_demos_dir() -> str:
     """A real 4-episode open_room dataset, collected once per test session (test_pretrain reuses it)."""
     from envs import make_env
     from envs.expert import Expert, ExpertConfig
-    from train.commands.collect import collect
+    from train.demos import collect
     from train.loop import fast_compile_options
 
     env = make_env("open_room", **SMALL_ENV)
@@ -82,6 +82,7 @@ def test_clear_errors(tmp_path):
         demos.validate(frames, goal, action * 3, start)
 
 
+@pytest.mark.slow
 def test_collected_steps_align_with_their_own_observation():
     d = demos.load(tiny_demos_dir())
     assert d.episodes == EPISODES and d.manifest["seed"] == SEED
@@ -89,7 +90,7 @@ def test_collected_steps_align_with_their_own_observation():
 
     env = make_env("open_room", **SMALL_ENV)
     reset, step = jax.jit(env.reset), jax.jit(env.step, **fast_compile_options(True))
-    # episode 0 of collect's first batch starts from this key (see train/commands/collect.py)
+    # episode 0 of collect's first batch starts from this key (see train/demos.py: collect)
     key = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(SEED), 0), EPISODES)[0]
     state = reset(key)
     lo, hi = d.episode_start[0], d.episode_start[1]

@@ -8,8 +8,8 @@ import pytest
 
 import numpy_reference as ref
 from gtrl_jax.encoders import Conv, Linear, dummy_observation, make_encoder, patchify, sincos_posemb
-from gtrl_jax.errors import GTRLError
-from gtrl_jax.networks import ModelConfig
+from gtrl_common.errors import GTRLError
+from model_spec import spec
 
 # Tiny models: 12x16 images, 3x4 grid of 4x4 patches, 2 RGB frames, D=8, 2 heads of 4, MLP 16.
 TINY = dict(image_height=12, image_width=16, grid=(3, 4), channels=3, frames=2, dim=8, blocks=2,
@@ -34,9 +34,9 @@ def random_obs(cfg, batch, seed):
 def build(kind, seed=0, **overrides):
     """(cfg, encoder, params) of a tiny config, cached across tests. Eager init: compiling
     init is slower than dispatching its few random ops."""
-    cfg = ModelConfig(**{**TINY, "encoder": kind, **overrides})
-    enc = make_encoder(cfg)
-    params = enc.init(jax.random.PRNGKey(seed), dummy_observation(cfg))["params"]
+    cfg = spec(**{**TINY, "encoder": kind, **overrides})
+    enc = make_encoder(cfg.model, cfg.image_shape)
+    params = enc.init(jax.random.PRNGKey(seed), dummy_observation(cfg.model, cfg.image_shape))["params"]
     return cfg, enc, params
 
 
@@ -92,7 +92,8 @@ def test_convnet_shape():
 ])
 def test_bad_configs_raise_at_construction(bad):
     with pytest.raises(GTRLError):
-        ModelConfig(**{**TINY, **bad})
+        cfg = spec(**{**TINY, **bad})
+        cfg.model.check_image(cfg.image_shape)     # grid / conv fit: against the env's image
 
 
 def test_bad_observations_raise_at_call(got):
@@ -166,7 +167,7 @@ def test_goal_token_index_0_and_row_major_patches(got):
 def test_patchify_order_matches_reference(got):
     cfg, _, _ = got
     image = random_obs(cfg, 2, 4)["image"]
-    np.testing.assert_allclose(patchify(image, cfg), ref.patches(np.asarray(image), cfg), rtol=1e-6)
+    np.testing.assert_allclose(patchify(image, cfg.grid), ref.patches(np.asarray(image), cfg), rtol=1e-6)
 
 
 # --- float64 numpy reference -----------------------------------------------------------------

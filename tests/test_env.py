@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from env_fixtures import THIN_WALL, boxes_only, env_world, footprint_points, points_inside_world
 from envs import AutoReset, EnvConfig, make_env
 from envs.reward import goal_state, reward, wrap_angle
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 T = 25  # steps per single-env rollout (one compilation)
 
@@ -194,6 +194,7 @@ def test_robot_never_inside_obstacles(sim, seed, actions):
     assert (np.asarray(done)[np.asarray(coll) > 0] == 1).all()
 
 
+@pytest.mark.slow
 def test_vmap_and_auto_reset_draws_new_goals(sim):
     env = sim["env"]
     n = 6

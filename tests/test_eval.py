@@ -6,11 +6,7 @@ import numpy as np
 import pytest
 
 from eval import protocol
-from train import config as tc
-from train.commands.eval import evaluate_run
-from train.commands.train import train
-
-SMOKE = tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False})
+from eval.evaluate import evaluate_run
 
 
 def test_evaluation_keys_fixed_per_world_seed_episode():
@@ -43,12 +39,11 @@ def test_summarise_hand_values():
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("evalrun") / "run"
-    train(SMOKE, out, preset="smoke")        # same compiled program as tests/test_train.py
-    return out
+def run_dir(smoke_run_dir):
+    return smoke_run_dir["dir"]              # the session's smoke run (tests/conftest.py)
 
 
+@pytest.mark.slow
 def test_gtrl_eval_on_a_run_is_deterministic_and_uses_the_fixed_set(run_dir, tmp_path):
     res = evaluate_run(run_dir, None, None, 2, 3, "all", tmp_path / "e.json")
     again = evaluate_run(run_dir, None, None, 2, 3, "1", tmp_path / "e1.json")
@@ -66,3 +61,20 @@ def test_gtrl_eval_on_a_run_is_deterministic_and_uses_the_fixed_set(run_dir, tmp
     assert a0["start_pose"] == a1["start_pose"] and a0["goal_xy"] == a1["goal_xy"]
     assert len({tuple(p) for p in a0["start_pose"]}) == 6
     assert "agent 1 (seed 1)" in res["table"] and "mean" in res["table"]
+
+
+@pytest.mark.slow
+def test_gtrl_video_writes_a_gif_of_evaluation_episodes(run_dir, tmp_path, capsys):
+    import imageio.v3 as iio
+
+    from train import cli
+    out = tmp_path / "ep.gif"
+    assert cli.main(["video", "--run", str(run_dir), "--episodes", "1", "--out", str(out)]) == 0
+    frames = iio.imread(out, index=None)
+    assert frames.ndim == 4 and frames.shape[0] >= 2 and frames.shape[-1] in (3, 4)
+    assert out.read_bytes()[:6] in (b"GIF87a", b"GIF89a")
+    assert frames[0].std() > 0 and not (frames[0] == frames[-1]).all()
+    for argv, message in [(["--out", str(tmp_path / "x.avi")], "must end in .gif or .mp4"),
+                          (["--out", str(tmp_path / "no" / "x.gif")], "does not exist")]:
+        assert cli.main(["video", "--run", str(run_dir), "--episodes", "1", *argv]) == 2
+        assert message in capsys.readouterr().err

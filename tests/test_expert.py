@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from envs import make_env
-from envs.expert import Expert, ExpertConfig, evaluate_expert, noisy_action
-from gtrl_jax.errors import GTRLError
+from envs.expert import Expert, ExpertConfig, noisy_action
+from eval.evaluate import evaluate_expert
+from gtrl_common.errors import GTRLError
 from train.loop import fast_compile_options
 
 SMALL_ENV = dict(image_width=16, image_height=12, max_steps=30, goal_min_distance=1.0,
@@ -78,6 +79,7 @@ def test_noisy_action_keeps_range_and_changes_action():
     np.testing.assert_array_equal(noisy_action(jax.random.PRNGKey(0), clean, 0.0), clean)
 
 
+@pytest.mark.slow
 def test_expert_reaches_goals(env, expert):
     res = evaluate_expert(env, expert, "open_room", num_seeds=2, episodes=6, batch=12,
                           jit_options=fast_compile_options(True))

@@ -9,11 +9,11 @@ import jax
 import numpy as np
 import pytest
 
-from gtrl_jax import inference, policy_file
-from gtrl_jax.errors import GTRLError
+from gtrl_jax import inference, policy_file, reference_forward
+from gtrl_common.errors import GTRLError
 from gtrl_jax.export import JaxPolicy, export_policy
-from gtrl_jax.model_config import ModelConfig
 from gtrl_jax.networks import make_networks
+from model_spec import spec
 
 TINY = dict(image_height=12, image_width=16, channels=3, frames=2, grid=(3, 4), dim=8,
             blocks=2, heads=2, head_dim=4, mlp_dim=16, actor_hidden=(16, 16),
@@ -25,7 +25,13 @@ VARIANTS = {
     "vit_mean_sincos": dict(encoder="vit", vit_pool="mean", vit_posemb="sincos"),
     "convnet": dict(encoder="convnet"),
 }
-ACTION = dict(v_max=1.0, omega_max=math.pi / 2, goal_lambda=15.0)
+ACTION = dict(v_max=1.0, omega_max=math.pi / 2)
+
+
+def tiny(variant="got"):
+    """(spec, networks) of a tiny model of `variant` and the EnvConfig with its geometry."""
+    cfg = spec(**{**TINY, **VARIANTS[variant]})
+    return cfg, make_networks(cfg.model, cfg.image_shape)
 
 
 def random_obs(cfg, rng):
@@ -36,17 +42,17 @@ def random_obs(cfg, rng):
 
 @pytest.fixture(scope="module", params=sorted(VARIANTS))
 def exported(request, tmp_path_factory):
-    cfg = ModelConfig(**{**TINY, **VARIANTS[request.param]})
-    params = make_networks(cfg).init(jax.random.PRNGKey(3))
+    cfg, nets = tiny(request.param)
+    params = nets.init(jax.random.PRNGKey(3))
     path = tmp_path_factory.mktemp("export") / f"{request.param}.npz"
-    export_policy(params, cfg, path, source="test", **ACTION)
+    export_policy(params, cfg.model, path, cfg.camera, source="test")
     return cfg, params, path
 
 
 def test_numpy_runtime_matches_jax_actor(exported):
     cfg, params, path = exported
     policy = inference.load(path)
-    twin = JaxPolicy(params, cfg, v_max=1.0, omega_max=math.pi / 2)
+    twin = JaxPolicy(params, cfg.model, cfg.image_shape, **ACTION)
     rng = np.random.default_rng(0)
     worst = 0.0
     for _ in range(8):
@@ -56,6 +62,20 @@ def test_numpy_runtime_matches_jax_actor(exported):
         worst = max(worst, float(np.max(np.abs(a_np - a_jax))))
         np.testing.assert_allclose(policy.act(image, goal), twin.act(image, goal), atol=1e-5)
     assert worst < 1e-5, worst
+
+
+def test_fast_runtime_matches_the_plain_reference(exported):
+    """The folded runtime against the forward pass written plainly (float64, no shortcut),
+    both reading the same file: the fast path's rewrites are exact."""
+    cfg, _, path = exported
+    policy = inference.load(path)
+    meta, params = reference_forward.read(path)
+    rng = np.random.default_rng(2)
+    for _ in range(4):
+        image, goal = random_obs(cfg, rng)
+        np.testing.assert_allclose(policy.act_normalized(image, goal),
+                                   reference_forward.act_normalized(meta, params, image, goal),
+                                   atol=2e-6)
 
 
 def _perturbed(params, key, qkv_gain):
@@ -75,20 +95,23 @@ def test_runtime_folds_hold_for_perturbed_weights(variant, tmp_path):
     """The runtime's weight folding (LayerNorm, centred residual stream, attention and MLP
     products) on weights far from init; gain 4 makes the logits large enough that the
     softmax must keep its max shift, gain 1 lets it skip the shift: both paths are checked."""
-    cfg = ModelConfig(**{**TINY, **VARIANTS[variant]})
-    params = make_networks(cfg).init(jax.random.PRNGKey(3))
+    cfg, nets = tiny(variant)
+    params = nets.init(jax.random.PRNGKey(3))
     for gain, shift in ((1.0, False), (4.0, True)):
         noisy = _perturbed(params, jax.random.PRNGKey(5), gain)
         path = tmp_path / f"g{gain}.npz"
-        export_policy(noisy, cfg, path, source="test", **ACTION)
+        export_policy(noisy, cfg.model, path, cfg.camera, source="test")
         policy = inference.load(path)
         assert [b["softmax_shift"] for b in policy.blocks] == [shift] * cfg.blocks
-        twin = JaxPolicy(noisy, cfg, v_max=1.0, omega_max=math.pi / 2)
+        twin = JaxPolicy(noisy, cfg.model, cfg.image_shape, **ACTION)
+        meta, plain = reference_forward.read(path)
         rng = np.random.default_rng(0)
         for _ in range(6):
             image, goal = random_obs(cfg, rng)
-            np.testing.assert_allclose(policy.act_normalized(image, goal),
-                                       twin.act_normalized(image, goal), atol=1e-5)
+            fast = policy.act_normalized(image, goal)
+            np.testing.assert_allclose(fast, twin.act_normalized(image, goal), atol=1e-5)
+            np.testing.assert_allclose(fast, reference_forward.act_normalized(meta, plain, image, goal),
+                                       atol=1e-5)
 
 
 def test_meta_round_trip(exported):
@@ -131,17 +154,17 @@ def test_bad_inputs_are_value_errors(exported, tmp_path):
 def test_export_refuses_bad_params_and_is_atomic(exported, tmp_path):
     cfg, params, path = exported
     with pytest.raises(GTRLError):
-        export_policy({"actor": params["actor"]}, cfg, tmp_path / "x.npz", **ACTION)
+        export_policy({"actor": params["actor"]}, cfg.model, tmp_path / "x.npz", cfg.camera)
     nan_params = jax.tree_util.tree_map(lambda a: a * np.nan, params)
     target = tmp_path / "good.npz"
-    export_policy(params, cfg, target, **ACTION)
+    export_policy(params, cfg.model, target, cfg.camera)
     before = target.read_bytes()
     with pytest.raises(GTRLError, match="non-finite"):
-        export_policy(nan_params, cfg, target, **ACTION)
+        export_policy(nan_params, cfg.model, target, cfg.camera)
     assert target.read_bytes() == before  # a failed export never overwrites a good one
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".tmp")] == []
     with pytest.raises(GTRLError, match="does not exist"):
-        export_policy(params, cfg, tmp_path / "no" / "dir.npz", **ACTION)
+        export_policy(params, cfg.model, tmp_path / "no" / "dir.npz", cfg.camera)
 
 
 def test_runtime_imports_without_jax(exported):
@@ -162,28 +185,23 @@ def test_runtime_imports_without_jax(exported):
 # --- from a trained run: `gtrl export` + parity on real env observations ---------------------
 
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
-    from train import config as tc
-    from train.commands.train import train
-
-    out = tmp_path_factory.mktemp("exportrun") / "run"
-    train(tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False}), out, preset="smoke")
-    return out
+def smoke_run(smoke_run_dir):
+    return smoke_run_dir["dir"]              # the session's smoke run (tests/conftest.py)
 
 
+@pytest.mark.slow
 def test_gtrl_export_of_a_run_matches_its_jax_twin_on_env_observations(smoke_run, tmp_path):
     from envs import make_env
     from train import cli
-    from train import config as tc
-    from train.checkpoint import load_agent
+    from train.policies import jax_policy, load_agent
 
     out = tmp_path / "policy.npz"
     assert cli.main(["export", "--run", str(smoke_run), "--out", str(out), "--seed", "1"]) == 0
     policy = inference.load(out)
-    twin = JaxPolicy.from_checkpoint(smoke_run, agent=1)
-    other = JaxPolicy.from_checkpoint(smoke_run, agent=0)
+    twin = jax_policy(smoke_run, agent=1)
+    other = jax_policy(smoke_run, agent=0)
     _, cfg, _ = load_agent(smoke_run, None, 1)
-    env = make_env(tc.resolve_world(cfg.world), cfg.env)
+    env = make_env(cfg.world, cfg.env)
     assert policy.meta["v_max"] == cfg.env.v_max and "agent 1" in policy.meta["source"]
     keys = jax.random.split(jax.random.PRNGKey(7), 4)
     states = [env.reset(k) for k in keys]
@@ -197,6 +215,7 @@ def test_gtrl_export_of_a_run_matches_its_jax_twin_on_env_observations(smoke_run
     assert differs  # the file holds agent 1, not agent 0
 
 
+@pytest.mark.slow
 def test_gtrl_export_bad_input(smoke_run, tmp_path, capsys):
     from train import cli
 

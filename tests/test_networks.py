@@ -8,16 +8,17 @@ import pytest
 
 import numpy_reference as ref
 from gtrl_jax import complexity
-from gtrl_jax.errors import GTRLError
-from gtrl_jax.networks import ModelConfig, make_networks
+from gtrl_common.errors import GTRLError
+from gtrl_jax.networks import make_networks
+from model_spec import spec
 from test_encoders import TINY, random_obs, rel_err
 from train.cli import main as gtrl
 
 
 @pytest.fixture(scope="module", params=["shared", "separate"])
 def bundle(request):
-    cfg = ModelConfig(**{**TINY, "critic_layout": request.param})
-    nets = make_networks(cfg)
+    cfg = spec(**{**TINY, "critic_layout": request.param})
+    nets = make_networks(cfg.model, cfg.image_shape)
     return cfg, nets, nets.init(jax.random.PRNGKey(0))
 
 
@@ -111,8 +112,8 @@ def test_gradient_routing(bundle):
 
 @pytest.mark.parametrize("kind", ["vit", "convnet"])
 def test_baseline_networks_build(kind):
-    cfg = ModelConfig(**{**TINY, "encoder": kind})
-    nets = make_networks(cfg)
+    cfg = spec(**{**TINY, "encoder": kind})
+    nets = make_networks(cfg.model, cfg.image_shape)
     params = nets.init(jax.random.PRNGKey(1))
     obs = random_obs(cfg, 2, 4)
     latent = nets.encode(params, obs)
@@ -125,32 +126,33 @@ def test_baseline_networks_build(kind):
 
 def test_make_networks_rejects_bad_input():
     with pytest.raises(GTRLError):
-        make_networks({"encoder": "got"})
+        make_networks({"encoder": "got"}, (12, 16, 6))
+    with pytest.raises(GTRLError, match="not divisible"):
+        make_networks(spec(**TINY).model, (13, 16, 6))
 
 
 # --- complexity ------------------------------------------------------------------------------
 
 def test_default_got_param_count_by_hand():
-    cfg = ModelConfig()  # RGB 160x120, 4 frames, D=32, 2 blocks x 4 heads x 64, MLP 2048
+    cfg = spec()  # RGB 160x120, 4 frames, D=32, 2 blocks x 4 heads x 64, MLP 2048
     d, tokens, patch_dim, inner, mlp = 32, 65, 15 * 20 * 3 * 4, 4 * 64, 2048
     block = 2 * 2 * d + d * 3 * inner + (inner * d + d) + (d * mlp + mlp) + (mlp * d + d)
     encoder = (2 * d + d) + (patch_dim * d + d) + tokens * d + 2 * block + 2 * d
     actor = (d * 128 + 128) + (128 * 128 + 128) + 2 * (128 * 2 + 2)
-    shapes = jax.eval_shape(make_networks(cfg).init, jax.random.PRNGKey(0))
+    shapes = jax.eval_shape(make_networks(cfg.model, cfg.image_shape).init, jax.random.PRNGKey(0))
     assert complexity.count_params(shapes["encoder"]) == encoder
     assert complexity.count_params(shapes["actor"]) == actor
     assert encoder + actor == 470_884
     # Reference code's grey 128x160 actor: 396,806 including its unused class token (32) and
     # unused classifier head (LayerNorm 64 + Linear(32->2) 66).
-    grey = jax.eval_shape(make_networks(ModelConfig(image_height=128, channels=1)).init,
-                          jax.random.PRNGKey(0))
+    grey = jax.eval_shape(make_networks(cfg.model, (128, 160, 4)).init, jax.random.PRNGKey(0))
     assert complexity.count_params(grey["encoder"]) + complexity.count_params(grey["actor"]) \
         == 396_806 - 32 - 64 - 66
 
 
 def test_default_got_macs_by_hand():
-    cfg = ModelConfig()
-    nets = make_networks(cfg)
+    cfg = spec()
+    nets = make_networks(cfg.model, cfg.image_shape)
     shapes = jax.eval_shape(nets.init, jax.random.PRNGKey(0))
     params = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     obs = {"image": jnp.zeros((1, 120, 160, 12), jnp.uint8), "goal": jnp.zeros((1, 2))}
@@ -173,14 +175,14 @@ def test_convnet_macs_and_xla_flop_convention():
 
 
 def test_gtrl_info_json_and_table(capsys):
-    flags = ["--image-height", "12", "--image-width", "16", "--grid", "3", "4", "--frames", "2",
+    flags = ["--image-height", "12", "--image-width", "16", "--frames", "2", "--grid", "3", "4",
              "--dim", "8", "--heads", "2", "--head-dim", "4", "--mlp-dim", "16",
              "--goal-embed-dim", "4", "--conv-channels", "4", "8", "--conv-kernel", "3",
              "--actor-hidden", "16", "--critic-hidden", "16", "8"]
     assert gtrl(["info", "--model", "got", "--json", *flags]) == 0
     report = json.loads(capsys.readouterr().out)
-    cfg = ModelConfig(**TINY)
-    shapes = jax.eval_shape(make_networks(cfg).init, jax.random.PRNGKey(0))
+    cfg = spec(**TINY)
+    shapes = jax.eval_shape(make_networks(cfg.model, cfg.image_shape).init, jax.random.PRNGKey(0))
     assert report["params"]["actor"] == complexity.count_params(shapes["encoder"]) + \
         complexity.count_params(shapes["actor"])
     enc = report["per_sample"]["encoder"]

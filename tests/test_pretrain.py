@@ -8,14 +8,17 @@ import jax
 import numpy as np
 import pytest
 
-from gtrl_jax import configs
-from gtrl_jax import demos as demos_io
-from gtrl_jax.errors import GTRLError
+from eval.evaluate import evaluate_imitation
+from gtrl_common import dataclass_flags
+from gtrl_common.errors import GTRLError
 from test_demos import tiny_demos_dir
-from train import checkpoint
-from train import config as tc
+from train import demos as demos_io
+from train import policies
 from train import pretrain as pt
+from train import train_config as tc
 from train.loop import fast_compile_options
+
+pytestmark = pytest.mark.slow   # end-to-end: `pytest -m "not slow"` skips it
 
 SMOKE_MODEL = tc.preset("smoke").model          # the tiny model of `gtrl train --preset smoke`
 FAST_COMPILE = fast_compile_options(True)
@@ -23,7 +26,7 @@ FAST = pt.PretrainConfig(epochs=4, patience=3, batch_size=16)
 
 
 def tiny_model(kind):
-    return configs.replace(SMOKE_MODEL, encoder="convnet" if kind == "cil" else kind)
+    return dataclass_flags.replace(SMOKE_MODEL, encoder="convnet" if kind == "cil" else kind)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,7 @@ def demos():
 @pytest.fixture(scope="module")
 def got_run(demos, tmp_path_factory):
     out = tmp_path_factory.mktemp("pre") / "got"
-    cfg = configs.replace(FAST, epochs=25, patience=25)
+    cfg = dataclass_flags.replace(FAST, epochs=25, patience=25)
     return out, pt.pretrain(demos, tiny_model("got"), cfg, out, kind="got", log=lambda *_: None)
 
 
@@ -47,9 +50,9 @@ def test_pretrained_beats_untrained_and_keeps_best(got_run, demos):
     assert min(vals) == pytest.approx(summary["best_val_rmse"])
     assert (out / "loss.png").stat().st_size > 0
     # the saved policy IS the best-validation model: recompute its validation RMSE
-    policy, params, cfg = pt.load_bc_policy(out)
+    policy, params, cfg, meta = policies.load_imitation_policy(out)
     _, val_idx = demos_io.split_episodes(demos, FAST.val_fraction, FAST.seed)
-    obs = {"image": demos.stacks(val_idx, cfg.frames), "goal": demos.goal[val_idx]}
+    obs = {"image": demos.stacks(val_idx, meta["frames"]), "goal": demos.goal[val_idx]}
     pred = np.asarray(policy.deterministic_action(params, obs))
     rmse = float(np.sqrt(np.mean((pred - demos.action[val_idx]) ** 2)))
     assert rmse == pytest.approx(summary["best_val_rmse"], rel=1e-4)
@@ -59,9 +62,11 @@ def test_train_init_loads_the_saved_weights(got_run):
     out, _ = got_run
     from gtrl_jax.networks import make_networks
 
-    nets = make_networks(SMOKE_MODEL)
+    demos = demos_io.load(tiny_demos_dir())
+    camera = pt.env_config_of(demos)
+    nets = make_networks(SMOKE_MODEL, pt.image_shape_of(demos))
     template = jax.eval_shape(nets.init, jax.random.PRNGKey(0))
-    loaded = checkpoint.load_pretrained(out / "policy.npz", SMOKE_MODEL, template)
+    loaded = policies.load_pretrained(out / "policy.npz", SMOKE_MODEL, camera, template)
     saved = dict(np.load(out / "policy.npz"))
     fresh = nets.init(jax.random.PRNGKey(0))
     flat = jax.tree_util.tree_flatten_with_path(loaded)[0]
@@ -70,10 +75,10 @@ def test_train_init_loads_the_saved_weights(got_run):
         name = "/".join(str(getattr(k, "key", k)) for k in path)
         np.testing.assert_array_equal(leaf, saved[name])
     assert not np.allclose(loaded["actor"]["mean"]["kernel"], fresh["actor"]["mean"]["kernel"])
-    with pytest.raises(GTRLError, match="another model config"):
-        other = configs.replace(SMOKE_MODEL, dim=16)
-        checkpoint.load_pretrained(out / "policy.npz", other,
-                                   jax.eval_shape(make_networks(other).init, jax.random.PRNGKey(0)))
+    with pytest.raises(GTRLError, match="another model or camera"):
+        other = dataclass_flags.replace(SMOKE_MODEL, dim=16)
+        policies.load_pretrained(out / "policy.npz", other, camera, jax.eval_shape(
+            make_networks(other, nets.image_shape).init, jax.random.PRNGKey(0)))
 
 
 @pytest.mark.parametrize("kind", ["vit", "convnet"])
@@ -85,11 +90,11 @@ def test_other_encoders_pretrain_and_export(kind, demos, tmp_path):
 
 
 def test_cil_baseline_trains_and_is_evaluated_as_a_policy(demos, tmp_path):
-    s = pt.pretrain(demos, tiny_model("cil"), configs.replace(FAST, epochs=6), tmp_path / "cil",
+    s = pt.pretrain(demos, tiny_model("cil"), dataclass_flags.replace(FAST, epochs=6), tmp_path / "cil",
                     kind="cil", log=lambda *_: None)
     assert s["best_val_rmse"] < s["untrained_val_rmse"] and s["policy"].endswith("cil.npz")
-    res = pt.evaluate_bc(tmp_path / "cil", "open_room", pt.env_config_of(demos), num_seeds=1, episodes=3,
-                         jit_options=FAST_COMPILE)
+    res = evaluate_imitation(tmp_path / "cil", "open_room", pt.env_config_of(demos), num_seeds=1,
+                             episodes=3, jit_options=FAST_COMPILE)
     assert res["unfinished_episodes"] == 0 and len(res["per_seed"]) == 1
     rates = res["per_seed"][0]
     assert rates["success"] + rates["collision"] + rates["timeout"] == pytest.approx(1.0)
@@ -102,16 +107,15 @@ def test_bad_inputs_are_clear_errors(demos, tmp_path):
     (tmp_path / "empty").mkdir()
     assert main(["pretrain", "--demos", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
     with pytest.raises(GTRLError, match="conflicts"):
-        pt.model_for_demos(demos, "got", {"image_width": 32})
-    with pytest.raises(GTRLError, match="--model"):
+        pt.model_for_demos(demos, "got", {"encoder": "vit"})
+    with pytest.raises(GTRLError, match="not divisible"):
+        pt.model_for_demos(demos, "got", {"grid": (5, 4)})        # 12 x 16 frames
+    with pytest.raises(GTRLError, match="policy kind"):
         pt.model_for_demos(demos, "resnet")
-    with pytest.raises(GTRLError, match="expects"):
-        pt.pretrain(demos, configs.replace(SMOKE_MODEL, image_width=32, image_height=24), FAST,
-                    tmp_path / "x")
     with pytest.raises(GTRLError, match="does not exist"):
-        pt.load_bc_policy(tmp_path / "nope.npz")
+        policies.load_imitation_policy(tmp_path / "nope.npz")
     with pytest.raises(GTRLError, match="val_fraction"):
         pt.PretrainConfig(val_fraction=1.0)
-    geometry = pt.model_for_demos(demos, "cil", {"dim": 8, "grid": (4, 4), "conv_channels": (4, 8),
-                                                  "conv_kernel": 3})
-    assert (geometry.image_width, geometry.encoder, geometry.dim) == (16, "convnet", 8)
+    cil = pt.model_for_demos(demos, "cil", {"dim": 8, "grid": (4, 4), "conv_channels": (4, 8),
+                                            "conv_kernel": 3})
+    assert (pt.image_shape_of(demos)[1], cil.encoder, cil.dim) == (16, "convnet", 8)

@@ -85,7 +85,7 @@ def test_mjx_caster_matches_mj_ray_on_boxes(mixed):
     mj_data = mujoco.MjData(mj_model)
     mj_data.qpos[:] = [100.0, 100.0, 0.0]
     mujoco.mj_forward(mj_model, mj_data)
-    from mujoco import mjx
+    from envs.mjx_import import mjx
     data = mjx.put_data(mj_model, mj_data)
     rng = np.random.default_rng(7)
     cast = jax.jit(lambda o, d: cast_mjx(mjx_model, data, robot_body, o, d))

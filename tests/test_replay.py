@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gtrl_jax import replay
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 H, W, C, K = 3, 2, 3, 4
 

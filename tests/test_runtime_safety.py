@@ -8,21 +8,20 @@ import jax
 import numpy as np
 import pytest
 
-from gtrl_jax import demos, inference, policy_file
+from gtrl_jax import inference, policy_file
+from train import demos
 from gtrl_jax.export import export_policy
 from gtrl_jax.robot import RobotLoop
-from gtrl_jax.model_config import ModelConfig
-from gtrl_jax.networks import make_networks
-from test_export import ACTION, TINY, random_obs
+from test_export import random_obs, tiny
 
-CFG = ModelConfig(**TINY)
+CFG, NETS = tiny("got")
 
 
 @pytest.fixture(scope="module")
 def export(tmp_path_factory):
-    params = make_networks(CFG).init(jax.random.PRNGKey(0))
+    params = NETS.init(jax.random.PRNGKey(0))
     path = tmp_path_factory.mktemp("safety") / "policy.npz"
-    export_policy(params, CFG, path, **ACTION)
+    export_policy(params, CFG.model, path, CFG.camera)
     return path
 
 
@@ -131,7 +130,7 @@ def test_outputs_get_the_umask_mode(export, tmp_path):
     old = os.umask(0o022)
     try:
         path = tmp_path / "p.npz"
-        export_policy(make_networks(CFG).init(jax.random.PRNGKey(1)), CFG, path, **ACTION)
+        export_policy(NETS.init(jax.random.PRNGKey(1)), CFG.model, path, CFG.camera)
         assert stat.S_IMODE(path.stat().st_mode) == 0o644
         folder = demos.save(tmp_path / "d", np.zeros((3, 2, 2, 3), np.uint8), np.zeros((3, 2)),
                             np.zeros((3, 2)), np.array([0, 3]), {"world": "x"})

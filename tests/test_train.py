@@ -19,13 +19,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gtrl_jax.errors import GTRLError
-from train import checkpoint, loop
-from train import config as tc
-from train import logging as runlog
-from train.commands.train import train
+from gtrl_common.errors import GTRLError
+from train import checkpoint, loop, policies
+from train import train_config as tc
+from train import run_log
+from train.run import train
 
-SMOKE = tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False})
+from conftest import SMOKE  # the session run's config
+
+pytestmark = pytest.mark.slow   # end-to-end: `pytest -m "not slow"` skips it
 TIMING = {"steps_per_s", "updates_per_s", "wall_s"}
 
 # Runs on 2 fake CPU devices (in a subprocess, concurrently with the in-process tests): a
@@ -36,8 +38,9 @@ SHARDED = r"""
 import json, pathlib, sys
 import jax
 assert len(jax.devices()) == 2, jax.devices()
-from train import config as tc, loop
-from train.commands.train import train
+from train import loop
+from train import train_config as tc
+from train.run import train
 out = pathlib.Path(sys.argv[1])
 cfg = tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False})
 single = tc.build(cfg, {"seeds": 1, "seed": 1})
@@ -71,7 +74,7 @@ def _same_metrics(a, b):
 
 
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
+def smoke_run(tmp_path_factory, smoke_run_dir):
     # The sharded run compiles in a subprocess on the other core while this one compiles.
     sharded_out = tmp_path_factory.mktemp("sharded") / "run"
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
@@ -79,11 +82,7 @@ def smoke_run(tmp_path_factory):
     proc = subprocess.Popen([sys.executable, "-c", SHARDED, str(sharded_out)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=pathlib.Path(__file__).parents[1])
-    out = tmp_path_factory.mktemp("smoke")
-    traces = loop.TRACES["chunk"]
-    summary = train(SMOKE, out, preset="smoke")
-    yield {"dir": out, "summary": summary, "traces": loop.TRACES["chunk"] - traces,
-           "sharded": (proc, sharded_out)}
+    yield {**smoke_run_dir, "sharded": (proc, sharded_out)}
     if proc.poll() is None:
         proc.kill()
         proc.communicate()
@@ -92,7 +91,7 @@ def smoke_run(tmp_path_factory):
 def test_run_folder_contents(smoke_run):
     out = smoke_run["dir"]
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["seeds"] == 2 and cfg["model"]["image_width"] == 16 and cfg["_preset"] == "smoke"
+    assert cfg["seeds"] == 2 and cfg["env"]["image_width"] == 16 and cfg["_preset"] == "smoke"
     rows = _rows(out / "metrics.csv")
     assert [int(r["chunk"]) for r in rows] == list(range(SMOKE.num_chunks))
     assert [int(r["env_steps"]) for r in rows] == [100, 200]
@@ -210,7 +209,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
         return ts, m
 
     monkeypatch.setattr(loop.Program, "run_chunk", poisoned)
-    with pytest.raises(runlog.TrainingDiverged, match="critic_loss became nan in chunk 1"):
+    with pytest.raises(run_log.TrainingDiverged, match="critic_loss became nan in chunk 1"):
         train(SMOKE, tmp_path / "nan", program=prog, preset="smoke")
     assert checkpoint.Checkpoints(tmp_path / "nan", read_only=True).steps() == [0]
     assert len(_rows(tmp_path / "nan" / "metrics.csv")) == 1
@@ -245,9 +244,9 @@ def test_init_from_pretrained_export(smoke_run, tmp_path):
     params, _ = checkpoint.Checkpoints(smoke_run["dir"], read_only=True).restore_params()
     agent1 = jax.tree_util.tree_map(lambda x: np.asarray(x[1]), params)
     path = tmp_path / "pre.npz"
-    export_policy(agent1, SMOKE.model, path, v_max=1.0, omega_max=1.5, goal_lambda=15.0)
+    export_policy(agent1, SMOKE.model, path, SMOKE.env)
     template = jax.eval_shape(prog.nets.init, jax.random.PRNGKey(0))
-    loaded = checkpoint.load_pretrained(path, SMOKE.model, template)
+    loaded = policies.load_pretrained(path, SMOKE.model, SMOKE.env, template)
     state = prog.init(loaded)
     for part in ("encoder", "actor"):
         for seed in range(2):
@@ -259,13 +258,17 @@ def test_init_from_pretrained_export(smoke_run, tmp_path):
     # the critic is still each seed's own random init
     c = state.agent.params["critic"]["q1"]["out"]["kernel"]
     assert not np.array_equal(np.asarray(c[0]), np.asarray(c[1]))
-    with pytest.raises(GTRLError, match="another model config"):
-        checkpoint.load_pretrained(path, tc.build(SMOKE, model={"dim": 16}).model, template)
+    with pytest.raises(GTRLError, match="another model or camera"):
+        policies.load_pretrained(path, tc.build(SMOKE, model={"dim": 16}).model, SMOKE.env,
+                                 template)
+    with pytest.raises(GTRLError, match="env.image_width"):
+        policies.load_pretrained(path, SMOKE.model, tc.build(SMOKE, env={"image_width": 32}).env,
+                                 template)
     with pytest.raises(GTRLError, match="does not exist"):
-        checkpoint.load_pretrained(tmp_path / "nope.npz", SMOKE.model, template)
+        policies.load_pretrained(tmp_path / "nope.npz", SMOKE.model, SMOKE.env, template)
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
-    with pytest.raises(GTRLError, match="not a gtrl policy export"):
-        checkpoint.load_pretrained(tmp_path / "bad.npz", SMOKE.model, template)
+    with pytest.raises(GTRLError, match="not a gtrl policy file"):
+        policies.load_pretrained(tmp_path / "bad.npz", SMOKE.model, SMOKE.env, template)
 
 
 

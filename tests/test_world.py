@@ -10,8 +10,9 @@ import pytest
 from envs.collision import footprint_circumradius, rect_rect_clearance, rect_point_sdf
 from envs.occupancy import largest_free_component, occupancy_grid
 from envs.procedural import generate
-from envs.world import World, load_world, world_arrays, world_from_dict
-from gtrl_jax.errors import GTRLError
+from envs.world import World, world_arrays, world_from_dict
+from envs.world_catalog import load_world
+from gtrl_common.errors import GTRLError
 
 
 def test_builtin_worlds_load_and_match_the_reference_layout():
@@ -29,7 +30,7 @@ def test_builtin_worlds_load_and_match_the_reference_layout():
 
 
 def test_every_shipped_world_loads_and_has_free_space():
-    from envs.world import BUILTIN_WORLDS
+    from envs.world_catalog import BUILTIN_WORLDS
     assert {"lab", "office"} <= set(BUILTIN_WORLDS)
     for name in BUILTIN_WORLDS:
         world = load_world(name)

@@ -23,7 +23,11 @@ import pathlib
 import jax
 import numpy as np
 
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
+
+class NoCheckpoint(GTRLError):
+    """A run folder without a finished checkpoint (the run stopped before its first save)."""
+
 
 # Config fields that may differ between a checkpoint and the run that resumes it.
 RESUMABLE_CHANGES = ("total_steps", "checkpoint_every", "keep_checkpoints", "progress")
@@ -103,7 +107,7 @@ class Checkpoints:
             diff = _first_difference(have or [], want)
             raise GTRLError(f"checkpoint {where} holds a different training state than this "
                             f"run builds ({diff}); it was written by another config or version "
-                            f"of gtrl: start a new --out folder")
+                            f"of gtrl: start a new run folder")
         leaves, treedef = jax.tree_util.tree_flatten(abstract_state)
         target = {f"{i:05d}": leaf for i, leaf in enumerate(leaves) if _size(leaf.shape) > 0}
         try:
@@ -113,7 +117,7 @@ class Checkpoints:
         except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
             raise GTRLError(f"checkpoint {where} is corrupt or incomplete ({type(e).__name__}: "
                             f"{str(e).splitlines()[0][:300] if str(e) else ''}); delete that "
-                            f"folder to resume from an older one, or start a new --out "
+                            f"folder to resume from an older one, or start a new run "
                             f"folder") from None
         restored = []
         for i, leaf in enumerate(leaves):
@@ -123,7 +127,7 @@ class Checkpoints:
                 if tuple(value.shape) != tuple(leaf.shape) or value.dtype != leaf.dtype:
                     raise GTRLError(f"checkpoint {where}: array {want[i]['path']} is "
                                     f"{value.dtype}{tuple(value.shape)}, expected "
-                                    f"{leaf.dtype}{tuple(leaf.shape)}; start a new --out folder")
+                                    f"{leaf.dtype}{tuple(leaf.shape)}; start a new run folder")
                 restored.append(value)
             else:
                 restored.append(jax.device_put(np.zeros(leaf.shape, leaf.dtype), leaf.sharding)
@@ -147,8 +151,8 @@ class Checkpoints:
     def _pick(self, chunk):
         steps = self.steps()
         if not steps:
-            raise GTRLError(f"no finished checkpoint in {self.directory}; nothing to resume "
-                            f"(run without --resume to start fresh)")
+            raise NoCheckpoint(f"no finished checkpoint in {self.directory}: the run stopped "
+                               f"before its first checkpoint was saved")
         if chunk is None:
             return steps[-1]
         if chunk not in steps:
@@ -190,68 +194,3 @@ def _norm(value):
     if isinstance(value, (list, tuple)):
         return [_norm(v) for v in value]
     return value
-
-
-# ----------------------------------------------------------------------------- --init files
-# A pre-trained encoder/actor file is the policy export of `gtrl_jax.export.export_policy`
-# (what `gtrl export` and the imitation pre-training write): an .npz with one float32 array
-# per parameter under its '/'-joined name ('encoder/block_0/qkv/kernel', 'actor/mean/bias')
-# and '__meta__' = UTF-8 JSON holding the full ModelConfig under "model".
-
-# ModelConfig fields that only shape the critic: a pre-trained actor may differ in them.
-CRITIC_ONLY_FIELDS = ("critic_layout", "critic_encoder", "critic_hidden")
-
-
-def load_pretrained(path, model_cfg, template: dict) -> dict:
-    """{"encoder", "actor"} params from an export file, checked against this run's model.
-
-    `template` is a params dict of this run's networks (e.g. nets.init(key)) giving the
-    expected structure and shapes.
-    """
-    import dataclasses
-
-    from gtrl_jax import policy_file
-
-    try:
-        meta, arrays = policy_file.read(path)
-        policy_file.check_finite(arrays, f"--init file {os.fspath(path)!r}")
-    except policy_file.PolicyFileError as e:
-        raise GTRLError(f"--init: {e}") from None
-    saved_model = meta.get("model", {})
-    current = dataclasses.asdict(model_cfg)
-    diffs = [f"{k}: file {saved_model.get(k)!r} vs run {v!r}" for k, v in current.items()
-             if k not in CRITIC_ONLY_FIELDS and _norm(saved_model.get(k)) != _norm(v)]
-    if diffs:
-        raise GTRLError(f"--init file {path!r} was trained with another model config "
-                        f"({'; '.join(diffs[:4])}); pass matching --model.* / --env.* flags")
-    out = {}
-    for part in ("encoder", "actor"):
-        flat, treedef = jax.tree_util.tree_flatten_with_path(template[part])
-        leaves = []
-        for key_path, leaf in flat:
-            name = part + "/" + "/".join(str(getattr(k, "key", k)) for k in key_path)
-            if name not in arrays:
-                raise GTRLError(f"--init file {path!r} lacks parameter {name!r}")
-            value = arrays[name]
-            if tuple(value.shape) != tuple(leaf.shape):
-                raise GTRLError(f"--init file {path!r}: {name} has shape {value.shape}, "
-                                f"this model needs {tuple(leaf.shape)}")
-            leaves.append(np.asarray(value, np.float32))
-        out[part] = jax.tree_util.tree_unflatten(treedef, leaves)
-    return out
-
-
-def load_agent(run_dir, chunk: int | None, agent: int):
-    """(params of one agent, TrainConfig, checkpoint meta) from a run's checkpoint."""
-    from train import config as tc
-
-    ckpts = Checkpoints(run_dir, read_only=True)
-    try:
-        params, meta = ckpts.restore_params(chunk)
-    finally:
-        ckpts.close()
-    cfg = tc.from_dict(meta["config"])
-    if not 0 <= agent < cfg.seeds:
-        raise GTRLError(f"agent/seed index {agent} out of range: the run trained {cfg.seeds} "
-                        f"agent(s), indices 0..{cfg.seeds - 1}")
-    return jax.tree_util.tree_map(lambda x: np.asarray(x[agent]), params), cfg, meta

@@ -12,7 +12,7 @@ import pkgutil
 import sys
 
 import train.commands
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):

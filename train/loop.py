@@ -37,7 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from envs.wrappers import autoreset_step
 from gtrl_jax import replay as rb
 from gtrl_jax import sac
-from gtrl_jax.configs import check
+from gtrl_common.errors import check
 
 TRACES = {"chunk": 0}   # incremented each time the chunk program is traced (tests: no retrace)
 
@@ -71,7 +71,7 @@ def final_observation(env, final):
 @dataclasses.dataclass(frozen=True, eq=False)
 class Program:
     """The compiled pieces of one training configuration (env, networks, hyper-parameters)."""
-    cfg: Any                 # train.config.TrainConfig
+    cfg: Any                 # train.train_config.TrainConfig
     env: Any
     nets: Any
     mesh: Mesh | None = None
@@ -96,7 +96,7 @@ class Program:
 
     # ---- one agent ---------------------------------------------------------------------
     def _init_one(self, key, init_params=None, use_init=False) -> TrainState:
-        c, m = self.cfg, self.cfg.model
+        c, m, e = self.cfg, self.cfg.model, self.cfg.env
         k_params, k_env, k_run = jax.random.split(key, 3)
         params = self.nets.init(k_params)
         if init_params is not None:          # pre-trained encoder/actor, the same for every seed
@@ -104,8 +104,8 @@ class Program:
                 lambda pre, own: jnp.where(use_init, pre, own), init_params,
                 {k: params[k] for k in init_params})}
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, c.num_envs))
-        replay = rb.init(c.buffer_size, c.num_envs, (m.image_height, m.image_width, m.channels),
-                         m.goal_dim, m.action_dim, stack=m.frames)
+        replay = rb.init(c.buffer_size, c.num_envs, (e.image_height, e.image_width, e.channels),
+                         m.goal_dim, m.action_dim, stack=e.frames)
         zeros = jnp.zeros((c.num_envs,), jnp.float32)
         return TrainState(agent=sac.init_state(params, self.hyper), env_state=env_state,
                           replay=replay,
@@ -148,7 +148,7 @@ class Program:
         return ts.replace(env_state=env_state, replay=replay, stats=stats, key=key,
                           env_steps=ts.env_steps + c.num_envs), ep
 
-    def _updates(self, agent, replay, key, allowed):
+    def sac_updates(self, agent, replay, key, allowed):
         """`updates_per_step` SAC steps; a seed whose replay is not ready keeps its agent."""
         c = self.cfg
 
@@ -182,15 +182,15 @@ class Program:
         ready = ready & (c.updates_per_step > 0)
         if c.updates_per_step == 0:
             return ts, {**ep, "updated": ready}
-        upd_shape = jax.eval_shape(jax.vmap(self._updates), ts.agent, ts.replay, k_upd, ready)[1]
+        upd_shape = jax.eval_shape(jax.vmap(self.sac_updates), ts.agent, ts.replay, k_upd, ready)[1]
         agent, upd = jax.lax.cond(
             jnp.any(ready),
-            lambda a: jax.vmap(self._updates)(a, ts.replay, k_upd, ready),
+            lambda a: jax.vmap(self.sac_updates)(a, ts.replay, k_upd, ready),
             lambda a: (a, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), upd_shape)),
             ts.agent)
         return ts.replace(agent=agent), {**ep, **upd, "updated": ready}
 
-    def _chunk(self, ts):
+    def chunk_program(self, ts):
         TRACES["chunk"] += 1      # Python side effect: runs only while tracing
         ts, per = jax.lax.scan(self._iteration, ts, None, length=self.iterations)
         updated = per.pop("updated")                       # (iterations, seeds)
@@ -217,7 +217,7 @@ class Program:
 
     def init(self, init_params: dict | None = None) -> TrainState:
         """Fresh state of all seeds, created directly on its devices; `init_params`
-        ({"encoder", "actor"}, e.g. from checkpoint.load_pretrained) replaces those parts."""
+        ({"encoder", "actor"}, e.g. from policies.load_pretrained) replaces those parts."""
         keys = self.seed_keys()
         if "init" not in self.compiled:
             # Explicit out_shardings commit the state to its devices, exactly as a restored
@@ -250,13 +250,13 @@ class Program:
     @property
     def chunk_fn(self):
         if "chunk" not in self.compiled:
-            self.compiled["chunk"] = jax.jit(self._chunk, donate_argnums=0, **self.jit_options)
+            self.compiled["chunk"] = jax.jit(self.chunk_program, donate_argnums=0, **self.jit_options)
         return self.compiled["chunk"]
 
     def run_chunk(self, ts: TrainState):
         """Advance every seed by one chunk; returns (state, metrics as numpy (seeds,) arrays)."""
         ts, metrics = self.chunk_fn(ts)
-        return ts, {k: _to_numpy(v) for k, v in metrics.items()}
+        return ts, {k: to_numpy(v) for k, v in metrics.items()}
 
     # ---- sharding ----------------------------------------------------------------------
     def state_shardings(self, ts):
@@ -295,14 +295,14 @@ def get_program(cfg, mesh: Mesh | None = None) -> Program:
     chunk are reused by every run with an equal config (a resumed run, eval after train)."""
     from envs import make_env
     from gtrl_jax.networks import make_networks
-    from train.config import resolve_world
 
     key = (program_key(cfg), None if mesh is None else (mesh.axis_names, mesh.devices.shape,
                                                          tuple(d.id for d in mesh.devices.flat)))
     prog = _PROGRAMS.get(key)
     if prog is None:
-        env = make_env(resolve_world(cfg.world), cfg.env)
-        prog = Program(cfg=cfg, env=env, nets=make_networks(cfg.model), mesh=mesh)
+        env = make_env(cfg.world, cfg.env)
+        nets = make_networks(cfg.model, env.observation_size["image"])
+        prog = Program(cfg=cfg, env=env, nets=nets, mesh=mesh)
         _PROGRAMS[key] = prog
     elif prog.cfg != cfg:
         # Same compiled functions (they read only the fields program_key keeps).
@@ -310,7 +310,7 @@ def get_program(cfg, mesh: Mesh | None = None) -> Program:
     return prog
 
 
-def _to_numpy(x) -> np.ndarray:
+def to_numpy(x) -> np.ndarray:
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
         from jax.experimental import multihost_utils
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))

@@ -5,7 +5,7 @@
 Loss: RMSE between tanh(mean) and the expert action (the reference code's criterion), Adam with
 global-norm gradient clipping, minibatches drawn without replacement each epoch (the last
 partial batch is dropped; shuffling changes it every epoch). The split is 80/20 by EPISODE
-(gtrl_jax.demos.split_episodes). Epoch 0 is the untrained model's validation loss; training
+(train.demos.split_episodes). Epoch 0 is the untrained model's validation loss; training
 stops at `epochs` or after `patience` epochs without a better validation loss, and the
 best-validation parameters are kept. Frames live on the device once; stacks are rebuilt per
 batch on the device (one gather), so memory is the dataset's frames, not its stacks.
@@ -25,9 +25,9 @@ import pathlib
 
 import numpy as np
 
-from gtrl_jax import configs
-from gtrl_jax.configs import check
-from gtrl_jax.errors import GTRLError
+from gtrl_common import dataclass_flags
+from gtrl_common.errors import check
+from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
 
 KINDS = ("got", "vit", "convnet", "cil")
@@ -66,18 +66,23 @@ class PretrainConfig:
 
 
 def model_for_demos(demos, kind: str, model_overrides: dict | None = None) -> ModelConfig:
-    """ModelConfig with the dataset's image geometry (conflicting --model.* flags are an error)."""
-    from train.config import with_image_geometry
-
+    """The ModelConfig of a `kind` policy with `model_overrides`; it is built for the dataset's
+    image shape (`image_shape_of(demos)`), checked here."""
     if kind not in KINDS:
-        raise GTRLError(f"--model must be one of {list(KINDS)}, got {kind!r}")
+        raise GTRLError(f"the policy kind must be one of {list(KINDS)}, got {kind!r}")
     model_overrides = dict(model_overrides or {})
     encoder = "convnet" if kind == "cil" else kind
     if model_overrides.pop("encoder", encoder) != encoder:
-        raise GTRLError(f"--model.encoder conflicts with --model {kind}; drop --model.encoder")
-    env_cfg = env_config_of(demos)
-    base = configs.replace(ModelConfig(), **model_overrides, encoder=encoder)
-    return with_image_geometry(env_cfg, base, model_overrides)
+        raise GTRLError(f"model encoder {model_overrides} conflicts with the policy kind {kind!r}")
+    cfg = dataclass_flags.replace(ModelConfig(), **model_overrides, encoder=encoder)
+    cfg.check_image(image_shape_of(demos))
+    return cfg
+
+
+def image_shape_of(demos) -> tuple[int, int, int]:
+    """(H, W, C·K) of the observation stacks of a dataset: its frames with the env's stack."""
+    h, w, c = demos.frames.shape[1:]
+    return int(h), int(w), int(c) * env_config_of(demos).frames
 
 
 def env_config_of(demos):
@@ -93,13 +98,13 @@ def env_config_of(demos):
         raise GTRLError(f"the dataset's env config does not match this gtrl version ({e})") from None
 
 
-def make_policy(kind: str, model_cfg: ModelConfig):
+def make_policy(kind: str, model_cfg: ModelConfig, image_shape):
     """(object with init/deterministic_action, names of the trained parameter groups)."""
     if kind == "cil":
         from gtrl_jax.cil import CILPolicy
-        return CILPolicy(model_cfg), ("cil",)
+        return CILPolicy(model_cfg, tuple(image_shape)), ("cil",)
     from gtrl_jax.networks import make_networks
-    return make_networks(model_cfg), ("encoder", "actor")
+    return make_networks(model_cfg, image_shape), ("encoder", "actor")
 
 
 def _batch_obs(frames, stack_idx, goal, idx):
@@ -119,25 +124,22 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     import jax.numpy as jnp
     import optax
 
-    from gtrl_jax import demos as demos_io
+    from train import demos as demos_io
 
     if kind not in KINDS:
-        raise GTRLError(f"--model must be one of {list(KINDS)}, got {kind!r}")
+        raise GTRLError(f"the policy kind must be one of {list(KINDS)}, got {kind!r}")
     out = pathlib.Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise GTRLError(f"--out {out} already exists and is not empty; choose a new folder")
-    shape = tuple(demos.frames.shape[1:])
-    want = (model_cfg.image_height, model_cfg.image_width, model_cfg.channels)
-    if shape != want:
-        raise GTRLError(f"the dataset's frames are {shape} (H, W, C) but the model expects {want}")
+        raise GTRLError(f"output folder {out} already exists and is not empty; choose a new one")
+    env_cfg = env_config_of(demos)
     train_idx, val_idx = demos_io.split_episodes(demos, cfg.val_fraction, cfg.seed)
     bs = min(cfg.batch_size, len(train_idx))
-    policy, groups = make_policy(kind, model_cfg)
+    policy, groups = make_policy(kind, model_cfg, image_shape_of(demos))
     key_init, key_shuffle = jax.random.split(jax.random.PRNGKey(cfg.seed))
     params = {g: p for g, p in policy.init(key_init).items() if g in groups}
 
     frames = jnp.asarray(demos.frames)
-    stack_idx = jnp.asarray(demos.stack_indices(model_cfg.frames), jnp.int32)
+    stack_idx = jnp.asarray(demos.stack_indices(env_cfg.frames), jnp.int32)
     goal = jnp.asarray(demos.goal, jnp.float32)
     action = jnp.asarray(demos.action, jnp.float32)
     tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(cfg.learning_rate))
@@ -191,7 +193,7 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
         val = float(val_rmse(params))
         rows.append({"epoch": epoch, "train_rmse": float(train_loss), "val_rmse": val})
         if not math.isfinite(val):
-            raise GTRLError(f"validation loss became {val} at epoch {epoch}; lower --learning-rate")
+            raise GTRLError(f"validation loss became {val} at epoch {epoch}; lower the learning rate")
         if val < best:
             best, best_epoch, best_params, since = val, epoch, host(params), 0
         else:
@@ -202,22 +204,20 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
             break
     out.mkdir(parents=True, exist_ok=True)
     _write_curve(out, rows)
-    env_cfg = env_config_of(demos)
-    meta_kw = dict(v_max=env_cfg.v_max, omega_max=env_cfg.omega_max, goal_lambda=env_cfg.lambda_goal)
     if kind == "cil":
         from gtrl_jax import cil
         policy_path = out / "cil.npz"
-        cil.save(best_params, model_cfg, policy_path, **meta_kw)
+        cil.save(best_params, model_cfg, policy_path, env_cfg)
     else:
         from gtrl_jax.export import export_policy
         policy_path = out / "policy.npz"
-        export_policy(best_params, model_cfg, policy_path, source=f"gtrl pretrain {kind} "
-                      f"(demos {demos.manifest.get('world')}, best epoch {best_epoch})", **meta_kw)
+        export_policy(best_params, model_cfg, policy_path, env_cfg, source=f"gtrl pretrain "
+                      f"{kind} (demos {demos.manifest.get('world')}, best epoch {best_epoch})")
     summary = {"kind": kind, "policy": str(policy_path), "epochs_run": rows[-1]["epoch"],
                "best_epoch": best_epoch, "best_val_rmse": best, "untrained_val_rmse": untrained,
                "train_steps": int(len(train_idx)), "val_steps": int(len(val_idx)),
                "world": demos.manifest.get("world"), "config": dataclasses.asdict(cfg),
-               "model": dataclasses.asdict(model_cfg)}
+               "model": dataclasses.asdict(model_cfg), "image_shape": list(image_shape_of(demos))}
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1))
     os.replace(tmp, out / "summary.json")
@@ -245,49 +245,5 @@ def _write_curve(out: pathlib.Path, rows: list[dict]) -> None:
     plt.close(fig)
 
 
-def load_bc_policy(path):
-    """(policy object with deterministic_action, params, ModelConfig) from policy.npz or cil.npz."""
-    import jax
-    import jax.numpy as jnp
-
-    path = os.fspath(path)
-    if os.path.isdir(path):
-        found = [p for p in ("policy.npz", "cil.npz") if os.path.isfile(os.path.join(path, p))]
-        if not found:
-            raise GTRLError(f"{path} holds neither policy.npz nor cil.npz; run `gtrl pretrain` first")
-        path = os.path.join(path, found[0])
-    from gtrl_jax import policy_file
-    try:
-        meta, _ = policy_file.read(path, formats=(policy_file.FORMAT, policy_file.CIL_FORMAT))
-    except policy_file.PolicyFileError as e:
-        raise GTRLError(str(e)) from None
-    if meta["format"] == policy_file.CIL_FORMAT:
-        from gtrl_jax import cil
-        params, model_cfg, _ = cil.load(path)
-        return cil.CILPolicy(model_cfg), params, model_cfg
-    from gtrl_jax.networks import make_networks
-    from train.checkpoint import load_pretrained
-
-    model_cfg = ModelConfig(**policy_file.model_fields(meta))
-    nets = make_networks(model_cfg)
-    template = jax.eval_shape(nets.init, jax.random.PRNGKey(0))
-    params = load_pretrained(path, model_cfg, template)
-    return nets, jax.tree_util.tree_map(jnp.asarray, params), model_cfg
-
-
-def evaluate_bc(path, world: str, env_cfg, num_seeds: int = 20, episodes: int = 50,
-                jit_options: dict | None = None) -> dict:
-    """A pre-trained policy on its own, with the paper's protocol (eval/protocol.py).
-
-    jit_options go to jax.jit (e.g. train.loop.fast_compile_options(True) for tiny CPU runs)."""
-    from envs.nav_env import make_env
-    from eval import protocol
-
-    policy, params, _ = load_bc_policy(path)
-    env = make_env(world, env_cfg)
-    return protocol.evaluate(env, policy, params, world, env_cfg.max_steps, env_cfg.dt,
-                             num_seeds=num_seeds, episodes=episodes, jit_options=jit_options)
-
-
-__all__ = ["PretrainConfig", "pretrain", "model_for_demos", "env_config_of", "make_policy",
-           "load_bc_policy", "evaluate_bc", "KINDS"]
+__all__ = ["PretrainConfig", "pretrain", "model_for_demos", "env_config_of", "image_shape_of",
+           "make_policy", "KINDS"]

@@ -14,7 +14,7 @@ import json
 import pathlib
 import time
 
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 NAME = "demo"
 HELP = "Run the whole pipeline at CPU size: camera snapshots, env speed, training, eval, export"
@@ -63,7 +63,12 @@ def run(args) -> int:
             print(f"gtrl demo: stage '{title}' failed (exit {code}); outputs so far are in {out}")
             return code
     print("\n== gtrl demo: numpy robot runtime vs JAX actor ==", flush=True)
-    summary = runtime_check(out)
+    from eval.parity import runtime_parity
+
+    summary = runtime_parity(out / "train", out / "policy.npz")
+    evaluation = json.loads((out / "eval.json").read_text())
+    summary["eval_success"] = evaluation["agents"][0]["summary"]["success"]["mean"]
+    summary["outputs"] = sorted(p.name for p in out.iterdir())
     summary["wall_s"] = round(time.time() - t0, 1)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"numpy runtime: max |a_numpy - a_jax| = {summary['parity_max_abs']:.2e} over "
@@ -72,33 +77,3 @@ def run(args) -> int:
     print(f"eval success rate {summary['eval_success']:.0%}; everything is in {out}/ "
           f"({summary['wall_s']:.0f} s)")
     return 0
-
-
-def runtime_check(out: pathlib.Path) -> dict:
-    """Parity of the exported numpy policy with the checkpoint's JAX actor on env observations."""
-    import jax
-    import numpy as np
-
-    from envs import make_env
-    from gtrl_jax import inference
-    from gtrl_jax.export import JaxPolicy
-    from train import config as tc
-    from train.checkpoint import load_agent
-
-    policy = inference.load(out / "policy.npz")
-    _, cfg, _ = load_agent(out / "train", None, 0)
-    twin = JaxPolicy.from_checkpoint(out / "train")
-    env = make_env(tc.resolve_world(cfg.world), cfg.env)
-    worst, times = 0.0, []
-    states = [env.reset(k) for k in jax.random.split(jax.random.PRNGKey(123), 8)]
-    for st in states:
-        image, goal = np.asarray(st.obs["image"]), np.asarray(st.obs["goal"])
-        t = time.perf_counter()
-        a = policy.act_normalized(image, goal)
-        times.append(time.perf_counter() - t)
-        worst = max(worst, float(np.max(np.abs(a - twin.act_normalized(image, goal)))))
-    evaluation = json.loads((out / "eval.json").read_text())
-    return {"parity_max_abs": worst, "parity_observations": len(states),
-            "numpy_median_ms": float(np.median(times) * 1e3),
-            "eval_success": evaluation["agents"][0]["summary"]["success"]["mean"],
-            "outputs": sorted(p.name for p in out.iterdir())}

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import pathlib
 
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 from train.commands.eval import checkpoint_source
 
 NAME = "export"
@@ -32,22 +32,11 @@ def run(args) -> int:
     out = pathlib.Path(args.out)
     if out.suffix != ".npz":
         raise GTRLError(f"--out {out} must end in .npz")
+    from train.policies import export_agent
+
     run_dir, chunk = checkpoint_source(args)
-    meta = export_run(run_dir, chunk, args.seed, out)
+    meta = export_agent(run_dir, chunk, args.seed, out)
     print(f"gtrl export: wrote {out} ({meta['model']['encoder']}, "
           f"{meta['image_width']}x{meta['image_height']}x{meta['channels']}x{meta['frames']}, "
           f"from {meta['source']})")
     return 0
-
-
-def export_run(run_dir, chunk, agent: int, out) -> dict:
-    """Export agent `agent` of a run's checkpoint (newest when chunk is None)."""
-    from gtrl_jax.export import export_policy
-    from train.checkpoint import load_agent
-
-    params, cfg, meta = load_agent(run_dir, chunk, agent)
-    source = f"{pathlib.Path(run_dir) / 'checkpoints' / str(meta['chunk'])} (agent {agent}, " \
-             f"seed {cfg.seed + agent}, {meta['env_steps']} env steps)"
-    return export_policy(params, cfg.model, out, v_max=cfg.env.v_max,
-                         omega_max=cfg.env.omega_max, goal_lambda=cfg.env.lambda_goal,
-                         source=source)

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import json
 
-from gtrl_jax import configs
+from envs.env_config import EnvConfig
+from gtrl_common import dataclass_flags
+from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ENCODERS, ModelConfig
 
 NAME = "info"
@@ -15,45 +17,21 @@ def add_arguments(parser) -> None:
     parser.add_argument("--model", choices=ENCODERS, default="got",
                         help="actor-side encoder (sets ModelConfig.encoder)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
-    configs.add_arguments(parser, ModelConfig, skip=("encoder",))
-
-
-def _m(x: float) -> str:
-    return f"{x / 1e6:8.3f} M"
-
-
-def format_report(report: dict) -> str:
-    """Human-readable table of `complexity.model_complexity`'s report."""
-    cfg, p, c = report["config"], report["params"], report["per_sample"]
-    lines = [
-        f"model {cfg['encoder']}: image {cfg['image_height']}x{cfg['image_width']} (HxW), "
-        f"{cfg['channels']} ch x {cfg['frames']} frames, grid {cfg['grid'][0]}x{cfg['grid'][1]}, "
-        f"D={cfg['dim']}, {cfg['blocks']} blocks x {cfg['heads']} heads x {cfg['head_dim']}, "
-        f"MLP {cfg['mlp_dim']}, critic layout {cfg['critic_layout']}"
-        + (f" ({cfg['critic_encoder']} critic encoder)" if cfg["critic_layout"] == "separate" else ""),
-        "",
-        f"{'part':<34}{'params':>12}{'MACs':>14}{'XLA FLOPs':>14}",
-    ]
-    rows = [("encoder (obs -> latent)", p["encoder"], c["encoder"]),
-            ("actor (obs -> mean, log_std)", p["actor"], c["actor"]),
-            ("  of which actor head", p["actor_head"], None),
-            ("critic" + (" heads (latent, a -> q1, q2)" if cfg["critic_layout"] == "shared"
-                         else " (obs, a -> q1, q2)"), p["critic"], c["critic"])]
-    for name, n, cost in rows:
-        macs = _m(cost["macs"]) if cost else ""
-        flops = _m(cost["flops"]) if cost else ""
-        lines.append(f"{name:<34}{n:>12,}{macs:>14}{flops:>14}")
-    lines.append(f"{'all trainable parameters':<34}{p['total']:>12,}")
-    lines += ["", "encoder parameters by module:"]
-    lines += [f"  {k:<32}{v:>12,}" for k, v in report["encoder_breakdown"].items()]
-    lines += ["", "per single-sample forward pass; " + report["convention"]]
-    return "\n".join(lines)
+    env = EnvConfig()
+    parser.add_argument("--image-width", type=int, default=env.image_width, help="image width W")
+    parser.add_argument("--image-height", type=int, default=env.image_height, help="image height H")
+    parser.add_argument("--channels", type=int, default=env.channels, help="channels per frame (3 RGB, 1 grey)")
+    parser.add_argument("--frames", type=int, default=env.frames, help="stacked frames")
+    dataclass_flags.add_arguments(parser, ModelConfig, skip=("encoder",))
 
 
 def run(args) -> int:
     from gtrl_jax import complexity
 
-    cfg = ModelConfig(encoder=args.model, **configs.overrides(args, ModelConfig))
-    report = complexity.model_complexity(cfg)
-    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    if min(args.image_width, args.image_height, args.channels, args.frames) < 1:
+        raise GTRLError("--image-width, --image-height, --channels and --frames must be >= 1")
+    cfg = ModelConfig(encoder=args.model, **dataclass_flags.overrides(args, ModelConfig))
+    image_shape = (args.image_height, args.image_width, args.channels * args.frames)
+    report = complexity.model_complexity(cfg, image_shape)
+    print(json.dumps(report, indent=2) if args.json else complexity.format_report(report))
     return 0

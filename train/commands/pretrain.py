@@ -11,7 +11,7 @@ the only evaluation the MultiModal-CIL baseline gets).
 """
 from __future__ import annotations
 
-from gtrl_jax import configs
+from gtrl_common import dataclass_flags
 from gtrl_jax.model_config import ModelConfig
 
 NAME = "pretrain"
@@ -29,31 +29,32 @@ def add_arguments(parser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=0,
                         help="episodes per evaluation seed of the pre-trained policy (0 = skip)")
     parser.add_argument("--world", default=None, help="evaluation world (default: the dataset's)")
-    configs.add_arguments(parser, PretrainConfig)
-    configs.add_arguments(parser, ModelConfig, prefix="model.")
+    dataclass_flags.add_arguments(parser, PretrainConfig)
+    dataclass_flags.add_arguments(parser, ModelConfig, prefix="model.")
 
 
 def run(args) -> int:
     import pathlib
 
     from eval import protocol
-    from gtrl_jax import demos as demos_io
-    from gtrl_jax.errors import GTRLError
+    from eval.evaluate import evaluate_imitation
+    from train import demos as demos_io
+    from gtrl_common.errors import GTRLError
     from train import pretrain as pt
 
     if args.eval_episodes < 0 or args.eval_seeds < 1:
         raise GTRLError("--eval-episodes must be >= 0 and --eval-seeds >= 1")
     demos = demos_io.load(args.demos)
-    cfg = pt.PretrainConfig(**configs.overrides(args, pt.PretrainConfig))
-    model_cfg = pt.model_for_demos(demos, args.model, configs.overrides(args, ModelConfig, prefix="model."))
+    cfg = pt.PretrainConfig(**dataclass_flags.overrides(args, pt.PretrainConfig))
+    model_cfg = pt.model_for_demos(demos, args.model, dataclass_flags.overrides(args, ModelConfig, prefix="model."))
     summary = pt.pretrain(demos, model_cfg, cfg, args.out, kind=args.model)
     print(f"gtrl pretrain: {args.out}: best val RMSE {summary['best_val_rmse']:.4f} at epoch "
           f"{summary['best_epoch']} (untrained {summary['untrained_val_rmse']:.4f}); "
           f"policy {summary['policy']}")
     if args.eval_episodes:
         world = args.world or demos.manifest.get("world")
-        res = pt.evaluate_bc(summary["policy"], world, pt.env_config_of(demos),
-                             args.eval_seeds, args.eval_episodes)
+        res = evaluate_imitation(summary["policy"], world, pt.env_config_of(demos),
+                                 args.eval_seeds, args.eval_episodes)
         path = pathlib.Path(args.out) / f"eval_{str(world).replace(':', '_').replace('/', '_')}.json"
         protocol.write_json(path, res)
         print(protocol.format_table([res], [args.model]))

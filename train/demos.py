@@ -1,4 +1,5 @@
-"""Demonstration datasets on disk: one frame per step, stacks rebuilt on read (as gtrl_jax/replay.py).
+"""Demonstration datasets: collected by the privileged expert (`collect`), stored one frame per
+step with stacks rebuilt on read (as gtrl_jax/replay.py).
 
 A dataset is a folder:
     manifest.json      format, world, seed, episodes, steps, env config, expert config, ...
@@ -22,7 +23,7 @@ import pathlib
 import numpy as np
 
 from gtrl_jax import policy_file
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 FORMAT = "gtrl-demos"
 FORMAT_VERSION = 1
@@ -92,7 +93,7 @@ def save(folder, frames, goal, action, episode_start, manifest: dict) -> pathlib
     action, episode_start = np.asarray(action, np.float32), np.asarray(episode_start, np.int64)
     validate(frames, goal, action, episode_start)
     if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
-        raise GTRLError(f"--out {folder} already exists and is not empty; choose a new folder")
+        raise GTRLError(f"{folder} already exists and is not empty; choose a new folder")
     folder.mkdir(parents=True, exist_ok=True)
     for name, arr in zip(ARRAYS, (frames, goal, action, episode_start)):
         _atomic_save(folder, f"{name}.npy", lambda f, a=arr: np.save(f, a, allow_pickle=False))
@@ -107,28 +108,28 @@ def load(folder, mmap: bool = False) -> Demos:
     """Read and check a dataset folder written by `save` (GTRLError says what is wrong)."""
     folder = pathlib.Path(folder)
     if not folder.is_dir():
-        raise GTRLError(f"--demos {folder} is not a folder; create one with `gtrl collect --out {folder}`")
+        raise GTRLError(f"{folder} is not a folder; collect a dataset into it first (gtrl collect)")
     mpath = folder / "manifest.json"
     if not mpath.is_file():
-        raise GTRLError(f"--demos {folder} has no manifest.json: not a (complete) dataset "
+        raise GTRLError(f"{folder} has no manifest.json: not a (complete) dataset "
                         f"written by `gtrl collect`")
     try:
         manifest = json.loads(mpath.read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise GTRLError(f"--demos {folder}: manifest.json is corrupt ({e})") from None
+        raise GTRLError(f"{folder}: manifest.json is corrupt ({e})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise GTRLError(f"--demos {folder}: manifest.json is not a {FORMAT!r} manifest")
+        raise GTRLError(f"{folder}: manifest.json is not a {FORMAT!r} manifest")
     arrays = {}
     for name in ARRAYS:
         path = folder / f"{name}.npy"
         try:
             arrays[name] = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
         except (OSError, ValueError, EOFError) as e:
-            raise GTRLError(f"--demos {folder}: cannot read {name}.npy ({type(e).__name__}: {e}); "
+            raise GTRLError(f"{folder}: cannot read {name}.npy ({type(e).__name__}: {e}); "
                             f"the dataset is incomplete or corrupt, collect it again") from None
     validate(arrays["frames"], arrays["goal"], arrays["action"], arrays["episode_start"])
     if manifest.get("steps") != arrays["frames"].shape[0]:
-        raise GTRLError(f"--demos {folder}: manifest says {manifest.get('steps')} steps, the "
+        raise GTRLError(f"{folder}: manifest says {manifest.get('steps')} steps, the "
                         f"arrays hold {arrays['frames'].shape[0]}; the dataset is corrupt")
     return Demos(manifest=manifest, **arrays)
 
@@ -158,4 +159,56 @@ def split_episodes(demos: Demos, val_fraction: float, seed: int) -> tuple[np.nda
     return steps[~is_val], steps[is_val]
 
 
-__all__ = ["Demos", "save", "load", "validate", "split_episodes", "FORMAT"]
+# ----------------------------------------------------------------------------- collection
+
+def collect(env, expert, world_name: str, episodes: int, seed: int = 0, noise: float = 0.0,
+            batch: int = 50, keep_failed: bool = False, max_attempts: int | None = None,
+            jit_options: dict | None = None):
+    """Run the expert until `episodes` are kept. Returns (frames, goal, action, episode_start, stats)."""
+    import jax
+
+    from envs.expert import rollout
+
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise GTRLError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if not (isinstance(batch, int) and batch >= 1):
+        raise GTRLError(f"batch must be an integer >= 1, got {batch!r}")
+    if not (noise >= 0 and np.isfinite(noise)):
+        raise GTRLError(f"noise must be >= 0, got {noise}")
+    batch = min(batch, episodes)
+    max_attempts = max_attempts or 4 * episodes + batch
+    run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps, noise, record=True),
+                  **(jit_options or {}))
+    base = jax.random.PRNGKey(seed)
+    frames, goals, actions, lengths = [], [], [], []
+    attempts, outcomes, i = 0, [], 0
+    while len(lengths) < episodes:
+        if attempts >= max_attempts:
+            raise GTRLError(f"the expert kept only {len(lengths)} of {attempts} episodes in world "
+                            f"{world_name!r} (outcomes: {np.bincount(outcomes, minlength=4)[1:]} "
+                            f"success/collision/time-out); check the world or the expert's settings")
+        keys = jax.random.split(jax.random.fold_in(base, i), batch)
+        out = jax.tree_util.tree_map(np.asarray, run(keys))
+        i += 1
+        attempts += batch
+        outcomes += out["outcome"].tolist()
+        for e in range(batch):
+            if len(lengths) >= episodes:
+                break
+            if out["outcome"][e] != 1 and not keep_failed:
+                continue
+            n = int(out["steps"][e])
+            if n == 0:
+                continue
+            frames.append(out["frame"][:n, e])
+            goals.append(out["goal"][:n, e])
+            actions.append(out["action"][:n, e])
+            lengths.append(n)
+    oc = np.bincount(np.asarray(outcomes), minlength=4)
+    stats = {"attempts": attempts, "success": int(oc[1]), "collision": int(oc[2]),
+             "timeout": int(oc[3] + oc[0]), "expert_success_rate": float(oc[1] / attempts)}
+    start = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    return (np.concatenate(frames), np.concatenate(goals), np.concatenate(actions), start, stats)
+
+
+__all__ = ["Demos", "save", "load", "validate", "split_episodes", "collect", "FORMAT"]

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss")
 COLUMNS = ("chunk", "env_steps", "episodes", "return", "return_std", "success_rate",
@@ -43,7 +43,7 @@ def check_finite(chunk: int, metrics: dict) -> None:
             raise TrainingDiverged(
                 f"{key} became {values[bad[0]]} in chunk {chunk} (seed(s) {bad.tolist()}); "
                 f"stopped without saving this chunk, the newest checkpoint is the last good "
-                f"state. Lower the learning rates or check the reward scale, then --resume")
+                f"state. Lower the learning rates or check the reward scale, then resume")
 
 
 def per_seed_rows(chunk: int, metrics: dict) -> list[dict]:

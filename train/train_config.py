@@ -3,8 +3,8 @@
 A TrainConfig nests the env's `EnvConfig` (field `env`) and the networks' `ModelConfig`
 (field `model`). On the command line every field is a flag: `--batch-size 64` for training
 fields, `--env.image-width 80` for env fields and `--model.blocks 4` for model fields, layered
-over a preset by `from_preset`. The model's image geometry (height, width, channels, frames)
-always follows the env's, so `--env.image-width 80` resizes both.
+over a preset by `build`. The env owns the image geometry; the networks are built for the
+env's observation shape.
 
 Imports no jax (the CLI builds every parser at start-up).
 """
@@ -14,15 +14,14 @@ import dataclasses
 import math
 import typing
 
-from gtrl_jax import configs
-from gtrl_jax.configs import check
-from gtrl_jax.errors import GTRLError
-from gtrl_jax.model_config import ModelConfig
+from gtrl_common import dataclass_flags
+from gtrl_common.errors import check
+from gtrl_common.errors import GTRLError
 from envs.env_config import EnvConfig
+from gtrl_jax.model_config import ModelConfig
 
-# EnvConfig field -> ModelConfig field that must agree (the networks read the env's images).
-IMAGE_FIELDS = {"image_height": "image_height", "image_width": "image_width",
-                "channels": "channels", "frames": "frames"}
+# ModelConfig fields of older run folders: the image geometry now lives in EnvConfig alone.
+_LEGACY_MODEL_FIELDS = ("image_height", "image_width", "channels", "frames")
 
 
 def _is_int(v) -> bool:
@@ -80,7 +79,7 @@ class TrainConfig:
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     """Env fields (flags --env.NAME)."""
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
-    """Network fields (flags --model.NAME); image geometry follows env."""
+    """Network fields (flags --model.NAME), built for the env's image shape."""
 
     def __post_init__(self):
         for name in ("seeds", "num_envs", "total_steps", "chunk_steps", "buffer_size",
@@ -94,9 +93,9 @@ class TrainConfig:
         check(self.chunk_steps % self.num_envs == 0,
               f"chunk_steps ({self.chunk_steps}) must be a multiple of num_envs ({self.num_envs}): "
               f"each iteration steps all envs once")
-        check(self.buffer_size // self.num_envs >= self.model.frames + 2,
+        check(self.buffer_size // self.num_envs >= self.env.frames + 2,
               f"buffer_size {self.buffer_size} is too small for {self.num_envs} envs "
-              f"(each env's replay stream needs >= frames + 2 = {self.model.frames + 2} slots)")
+              f"(each env's replay stream needs >= frames + 2 = {self.env.frames + 2} slots)")
         for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
             value = getattr(self, name)
             check(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
@@ -109,10 +108,7 @@ class TrainConfig:
         check(isinstance(self.env, EnvConfig), f"env must be an EnvConfig, got {type(self.env)}")
         check(isinstance(self.model, ModelConfig),
               f"model must be a ModelConfig, got {type(self.model)}")
-        for env_name, model_name in IMAGE_FIELDS.items():
-            a, b = getattr(self.env, env_name), getattr(self.model, model_name)
-            check(a == b, f"env.{env_name}={a} but model.{model_name}={b}: the networks read the "
-                          f"env's images; set the env field only (the model follows it)")
+        self.model.check_image(self.image_shape)
 
     @property
     def num_chunks(self) -> int:
@@ -120,11 +116,17 @@ class TrainConfig:
         return -(-self.total_steps // self.chunk_steps)
 
     @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """(H, W, C·K) of the env's observation images: what the networks are built for."""
+        e = self.env
+        return e.image_height, e.image_width, e.channels * e.frames
+
+    @property
     def resolved_target_entropy(self) -> float:
         return -float(self.model.action_dim) if self.target_entropy is None else self.target_entropy
 
     def to_dict(self) -> dict:
-        return configs.to_dict(self)
+        return dataclass_flags.to_dict(self)
 
 
 def _tupled(cls, values: dict) -> dict:
@@ -138,29 +140,17 @@ def _tupled(cls, values: dict) -> dict:
     return out
 
 
-def with_image_geometry(env: EnvConfig, model: ModelConfig, model_overrides: dict) -> ModelConfig:
-    """The model with the env's image geometry; explicit conflicting model flags are an error."""
-    changes = {}
-    for env_name, model_name in IMAGE_FIELDS.items():
-        value = getattr(env, env_name)
-        if model_name in model_overrides and model_overrides[model_name] != value:
-            raise GTRLError(f"--model.{model_name.replace('_', '-')} {model_overrides[model_name]} "
-                            f"conflicts with the env's {env_name}={value}; set "
-                            f"--env.{env_name.replace('_', '-')} instead")
-        changes[model_name] = value
-    return configs.replace(model, **changes)
-
-
 def build(base: TrainConfig, train: dict | None = None, env: dict | None = None,
           model: dict | None = None) -> TrainConfig:
     """`base` with overrides of training, env and model fields (validated once, at the end)."""
     train, env, model = dict(train or {}), dict(env or {}), dict(model or {})
     for key in ("env", "model"):
         if key in train:
-            raise GTRLError(f"set env/model fields with --{key}.NAME flags, not --{key}")
-    env_cfg = configs.replace(base.env, **env)
-    model_cfg = with_image_geometry(env_cfg, configs.replace(base.model, **model), model)
-    return configs.replace(base, env=env_cfg, model=model_cfg, **train)
+            raise GTRLError(f"set env/model fields through the env/model overrides, not the "
+                            f"training field {key!r}")
+    env_cfg = dataclass_flags.replace(base.env, **env)
+    model_cfg = dataclass_flags.replace(base.model, **model)
+    return dataclass_flags.replace(base, env=env_cfg, model=model_cfg, **train)
 
 
 def from_dict(d: dict) -> TrainConfig:
@@ -168,7 +158,8 @@ def from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     try:
         env = EnvConfig(**_tupled(EnvConfig, d.pop("env", {})))
-        model = ModelConfig(**_tupled(ModelConfig, d.pop("model", {})))
+        model = {k: v for k, v in d.pop("model", {}).items() if k not in _LEGACY_MODEL_FIELDS}
+        model = ModelConfig(**_tupled(ModelConfig, model))
         return TrainConfig(env=env, model=model, **_tupled(TrainConfig, d))
     except TypeError as e:
         raise GTRLError(f"config does not match this version of gtrl ({e}); start a new run "
@@ -176,9 +167,7 @@ def from_dict(d: dict) -> TrainConfig:
 
 
 def _preset(world: str, env: dict, model: dict, **train) -> TrainConfig:
-    env_cfg = EnvConfig(**env)
-    model_cfg = with_image_geometry(env_cfg, ModelConfig(**model), {})
-    return TrainConfig(world=world, env=env_cfg, model=model_cfg, **train)
+    return TrainConfig(world=world, env=EnvConfig(**env), model=ModelConfig(**model), **train)
 
 
 def _presets() -> dict[str, TrainConfig]:
@@ -187,7 +176,7 @@ def _presets() -> dict[str, TrainConfig]:
                       conv_kernel=3, goal_embed_dim=8)
     near_goals = dict(goal_min_distance=1.0, goal_max_distance=3.0)
     return {
-        # REFERENCE.md: 1 env, batch 32, buffer 20 k, lr 1e-3 / 1e-3 / 1e-4 (alpha), gamma 0.999,
+        # docs/REFERENCE.md: 1 env, batch 32, buffer 20 k, lr 1e-3 / 1e-3 / 1e-4 (alpha), gamma 0.999,
         # tau 0.005 every step, one update per env step, 100 k env steps (500 x <= 200).
         "paper": TrainConfig(),
         # GPU: 64 envs, 8 updates of batch 256 per vector step = the paper's replay ratio
@@ -214,16 +203,6 @@ def _presets() -> dict[str, TrainConfig]:
 
 
 PRESETS: dict[str, TrainConfig] = _presets()
-
-
-def resolve_world(world: str) -> str:
-    """A world name with a file envs/worlds/NAME.json becomes that file's path; built-in names,
-    'procedural[:SEED]' and paths pass through (envs.make_env validates them)."""
-    from envs.world import BUILTIN_WORLDS, WORLDS_DIR
-    candidate = WORLDS_DIR / f"{world}.json"
-    if world not in BUILTIN_WORLDS and "/" not in world and candidate.is_file():
-        return str(candidate)
-    return world
 
 
 def preset(name: str) -> TrainConfig:

@@ -1,4 +1,4 @@
-"""Env throughput: env steps/s (physics + collision + reward + render + auto-reset) per config.
+"""Env throughput (the harness of `gtrl bench-env`): env steps/s (physics + collision + reward + render + auto-reset) per config.
 
 Each measurement jit-compiles `steps` auto-reset steps of N vmapped envs with random
 actions inside one lax.scan (no Python in the loop), runs it once to compile and warm up,
@@ -15,12 +15,13 @@ import sys
 import time
 import traceback
 
+from gtrl_common.errors import GTRLError
+
 SIZES_HELP = "image sizes as WIDTHxHEIGHT, e.g. 160x120 80x60"
 
 
 def parse_size(text: str) -> tuple[int, int]:
     """'160x120' -> (160, 120)."""
-    from gtrl_jax.errors import GTRLError
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
@@ -33,7 +34,6 @@ def parse_size(text: str) -> tuple[int, int]:
 def parse_override(text: str) -> tuple[str, object]:
     """'physics_substeps=2' -> ('physics_substeps', 2); values parse as Python literals or stay strings."""
     import ast
-    from gtrl_jax.errors import GTRLError
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise GTRLError(f"config overrides look like FIELD=VALUE, got {text!r}")
@@ -120,7 +120,7 @@ def environment_info() -> dict:
             "machine": platform.machine(), "processor": platform.processor() or platform.machine()}
     try:
         import mujoco
-        from mujoco import mjx  # noqa: F401
+        from envs.mjx_import import mjx  # noqa: F401  (quiet import)
         from importlib.metadata import version
         info["mujoco"] = mujoco.__version__
         info["mujoco_mjx"] = version("mujoco-mjx")
@@ -152,7 +152,6 @@ def run_grid(world: str, n_envs: list[int], sizes: list[tuple[int, int]], raycas
              max_seconds: float = math.inf, mjx_max_envs: int = 1024, log=print,
              config: dict | None = None) -> dict:
     """Measure every (raycaster, size, N); failures and skips become rows with a status."""
-    from gtrl_jax.errors import GTRLError
     result = {"world": world, "env": environment_info(), "command": " ".join(sys.argv),
               "config_overrides": config or {},
               "time": time.strftime("%Y-%m-%d %H:%M:%S"), "results": []}

@@ -16,7 +16,7 @@ import inspect
 import textwrap
 import typing
 
-from gtrl_jax.errors import GTRLError
+from gtrl_common.errors import GTRLError
 
 
 @functools.cache
@@ -100,12 +100,6 @@ def replace(cfg, **changes):
         raise GTRLError(f"unknown {type(cfg).__name__} field(s) {unknown}; "
                         f"valid fields: {sorted(names)}")
     return dataclasses.replace(cfg, **changes)
-
-
-def check(condition: bool, message: str) -> None:
-    """Raise GTRLError(message) unless condition holds: validation one-liner."""
-    if not condition:
-        raise GTRLError(message)
 
 
 def to_dict(cfg) -> dict:

@@ -1,0 +1,100 @@
+"""Evaluation of the project's policies with the paper's protocol (eval/protocol.py): the agents
+of a run folder's checkpoint, an imitation-only policy file, and the privileged expert.
+
+    res = evaluate_run("runs/x", chunk=None, world="office", eval_seeds=20, episodes=50)
+    res = evaluate_imitation("pretrain/policy.npz", "lab", env_cfg)
+    res = evaluate_expert(env, expert, "lab")
+"""
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from eval import protocol
+from gtrl_common.errors import GTRLError
+
+
+def agent_indices(spec: str, seeds: int) -> list[int]:
+    """'all' or comma-separated agent indices -> a list checked against the run's seeds."""
+    if spec == "all":
+        return list(range(seeds))
+    try:
+        agents = [int(a) for a in spec.split(",")]
+    except ValueError:
+        raise GTRLError(f"agents must be 'all' or indices like 0,2; got {spec!r}") from None
+    bad = [a for a in agents if not 0 <= a < seeds]
+    if bad:
+        raise GTRLError(f"agents {bad} out of range: the run trained {seeds} agent(s)")
+    return agents
+
+
+def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json_path=None):
+    """Evaluate agents of a run's checkpoint; returns {"results", "table", "json_path"}."""
+    from envs import make_env
+    from gtrl_jax.networks import make_networks
+    from train import train_config as tc
+    from train.checkpoint import Checkpoints
+    from train.loop import fast_compile_options
+
+    ckpts = Checkpoints(run_dir, read_only=True)
+    params, meta = ckpts.restore_params(chunk)
+    ckpts.close()
+    cfg = tc.from_dict(meta["config"])
+    world = world or cfg.world
+    env = make_env(world, cfg.env)
+    nets = make_networks(cfg.model, cfg.image_shape)
+    results, labels = [], []
+    for a in agent_indices(agents, cfg.seeds):
+        agent_params = jax.tree_util.tree_map(lambda x: x[a], params)
+        res = protocol.evaluate(env, nets, agent_params, world, cfg.env.max_steps, cfg.env.dt,
+                                eval_seeds, episodes, fast_compile_options(cfg.fast_compile))
+        res.update(agent=a, seed=cfg.seed + a, checkpoint_chunk=meta["chunk"],
+                   env_steps=meta["env_steps"])
+        results.append(res)
+        labels.append(f"agent {a} (seed {cfg.seed + a}), chunk {meta['chunk']}, "
+                      f"{meta['env_steps']} env steps")
+    if json_path is None:
+        out_dir = pathlib.Path(run_dir) / "eval"
+        out_dir.mkdir(exist_ok=True)
+        json_path = out_dir / f"{pathlib.Path(str(world)).stem}_chunk{meta['chunk']}.json"
+    protocol.write_json(json_path, {"run": str(run_dir), "agents": results})
+    return {"results": results, "table": protocol.format_table(results, labels),
+            "json_path": str(json_path)}
+
+
+def evaluate_imitation(path, world: str, env_cfg, num_seeds: int = 20, episodes: int = 50,
+                       jit_options: dict | None = None) -> dict:
+    """A pre-trained (imitation-only) policy file on its own, with the paper's protocol.
+
+    jit_options go to jax.jit (e.g. train.loop.fast_compile_options(True) for tiny CPU runs)."""
+    from envs.nav_env import make_env
+    from train.policies import load_imitation_policy
+
+    policy, params, _, _ = load_imitation_policy(path)
+    env = make_env(world, env_cfg)
+    return protocol.evaluate(env, policy, params, world, env_cfg.max_steps, env_cfg.dt,
+                             num_seeds=num_seeds, episodes=episodes, jit_options=jit_options)
+
+
+def evaluate_expert(env, expert, world: str, num_seeds: int = 20, episodes: int = 50,
+                    batch: int = 250, jit_options: dict | None = None) -> dict:
+    """The expert on the fixed evaluation set of eval/protocol.py (same start/goal pairs).
+
+    Episodes run `batch` at a time (the last batch is padded, so one compilation serves all)."""
+    from envs.expert import rollout
+
+    keys = protocol.evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
+    n = keys.shape[0]
+    batch = max(1, min(batch, n))
+    pad = -n % batch
+    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, axis=0)]) if pad else keys
+    run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps), **(jit_options or {}))
+    parts = [jax.tree_util.tree_map(np.asarray, run(keys[i:i + batch]))
+             for i in range(0, keys.shape[0], batch)]
+    out = {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
+    rows = protocol.summarise(out, num_seeds, episodes, env.config.dt)
+    return {"world": world, "num_seeds": num_seeds, "episodes_per_seed": episodes,
+            "per_seed": rows, "summary": protocol.aggregate(rows)}

@@ -1,0 +1,26 @@
+"""Shared fixtures: one smoke training run for every test module that needs a run folder.
+
+Training the smoke preset (2 seeds, 2 chunks) compiles the chunk program once per process
+(train.loop.get_program caches it), and the run itself takes a few seconds; the modules that
+read a run folder (test_train, test_eval, test_export) share this one. Treat it as read-only:
+copy it (shutil.copytree) before changing it.
+
+Markers: `slow` marks the end-to-end tests (whole training runs, CLI pipelines, subprocesses),
+so that `pytest -m "not slow"` is the quick inner loop; CI and `make test` run everything.
+"""
+import pytest
+
+from train import loop
+from train import train_config as tc
+from train.run import train
+
+SMOKE = tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False})
+
+
+@pytest.fixture(scope="session")
+def smoke_run_dir(tmp_path_factory):
+    """{"dir", "summary", "traces"} of one finished smoke run (SMOKE: 2 seeds, 2 chunks)."""
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    traces = loop.TRACES["chunk"]
+    summary = train(SMOKE, out, preset="smoke")
+    return {"dir": out, "summary": summary, "traces": loop.TRACES["chunk"] - traces}
