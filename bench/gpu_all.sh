@@ -8,7 +8,8 @@
 #   STEPS="train env" TRAIN_CAP=200 ENV_ARGS="--n-envs 4096 ..." bash bench/gpu_all.sh
 #
 # Steps: env (env throughput), train (training throughput), gvv (GTRL vs vanilla on lab),
-# profile (XLA cost analysis + device-kernel trace of the SAC update).
+# profile (XLA cost analysis + device-kernel trace of the SAC update, then PROFILE_VARIANTS),
+# study (the paper-scale study stages of STUDY_ARGS, e.g. "--stages methods --budget-minutes 8").
 set -u
 OUT=${OUT:-/tmp/gpu_all}
 STAGE=$(mktemp -d)
@@ -18,6 +19,8 @@ ENV_ARGS=${ENV_ARGS:---n-envs 1 64 1024 4096 --sizes 160x120 80x60 --raycasters 
 TRAIN_ARGS=${TRAIN_ARGS:---seeds 1,5,32 --layouts shared,separate --paper-steps 2000 --budget-s 150}
 GVV_ARGS=${GVV_ARGS:---total-steps 5000 --budget-s 170}
 PROFILE_ARGS=${PROFILE_ARGS:---preset paper --seeds 1,5 --trace}
+# Further profile runs, ';'-separated lists of overrides, each its own invocation (5 seeds).
+PROFILE_VARIANTS=${PROFILE_VARIANTS:-two_encoder_passes=True;two_encoder_passes=True model.dtype=bfloat16}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 { nvidia-smi -L; python3 -c "import jax; print('jax', jax.__version__, jax.devices())"; } \
@@ -43,8 +46,17 @@ for s in $STEPS; do
              --out "$STAGE/train_throughput.json" ;;
     gvv) step gvv "${GVV_CAP:-230}" python3 bench/gtrl_vs_vanilla.py --out "$STAGE/gvv" $GVV_ARGS ;;
     profile) step profile "${PROFILE_CAP:-200}" python3 bench/profile_train.py $PROFILE_ARGS \
-               --out "$STAGE/profile_train.json" ;;
-    *) echo "unknown step $s (env, train, gvv, profile)" | tee -a "$OUT/summary.txt" ;;
+               --out "$STAGE/profile_train.json"
+             i=0
+             IFS=';' read -ra variants <<< "$PROFILE_VARIANTS"
+             for v in "${variants[@]}"; do
+               i=$((i + 1))
+               step "profile_v$i" "${PROFILE_VARIANT_CAP:-90}" python3 bench/profile_train.py \
+                 --preset paper --seeds 5 --trace --set $v --out "$STAGE/profile_train_v$i.json"
+             done ;;
+    study) step study "${STUDY_CAP:-500}" python3 -m train.cli study --scale paper \
+             --out "$STAGE/study_paper" --no-progress $STUDY_ARGS ;;
+    *) echo "unknown step $s (env, train, gvv, profile, study)" | tee -a "$OUT/summary.txt" ;;
   esac
 done
 true

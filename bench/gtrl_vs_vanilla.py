@@ -37,7 +37,8 @@ def main() -> int:
     p.add_argument("--patience", type=int, default=5)
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--total-steps", type=int, default=20_000, help="env steps per agent (paper: 100000)")
-    p.add_argument("--chunk-steps", type=int, default=1_000)
+    p.add_argument("--chunk-steps", type=int, default=None,
+                   help="env steps per chunk (default: the preset's, a multiple of its num_envs)")
     p.add_argument("--eval-seeds", type=int, default=20)
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--budget-s", type=float, default=520.0, help="skip phases starting after this")
@@ -72,9 +73,11 @@ def main() -> int:
         return value
 
     args.world = args.world or tc.preset(args.preset).world
-    base = tc.build(tc.preset(args.preset), {"world": args.world, "seeds": args.seeds,
-                                         "total_steps": args.total_steps,
-                                         "chunk_steps": args.chunk_steps, "progress": False})
+    overrides = {"world": args.world, "seeds": args.seeds, "total_steps": args.total_steps,
+                 "progress": False}
+    if args.chunk_steps is not None:
+        overrides["chunk_steps"] = args.chunk_steps
+    base = tc.build(tc.preset(args.preset), overrides)
     env = make_env(args.world, base.env)
     expert = Expert(env)
     print(f"gtrl_vs_vanilla on {res['device']}: {args.preset} preset, world {args.world}", flush=True)
@@ -103,8 +106,8 @@ def main() -> int:
     res["bc"] = phase("bc", lambda: evaluate_imitation(policy, args.world, base.env, es, ep)
                       ["summary"] if policy.is_file() else None)
     runs = {"gtrl": out / "runs" / "gtrl", "vanilla": out / "runs" / "vanilla"}
-    # As `gtrl train --init`: no uniform-random warm-up, the pre-trained policy acts from step 0.
-    gtrl_cfg = dataclasses.replace(base, random_steps=0)
+    # As `gtrl train --init`: the hot-start defaults (no random warm-up, critic warm-up, small α0).
+    gtrl_cfg = tc.hot_start(base, {})
     res["gtrl_train"] = phase("gtrl", lambda: train(gtrl_cfg, runs["gtrl"], init_path=policy,
                                                     preset=args.preset)
                               if policy.is_file() else None)

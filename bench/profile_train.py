@@ -122,7 +122,8 @@ def profile(preset: str, seeds: int, updates: int, repeats: int, chunk: bool, tr
     return out
 
 
-def _overrides(items: list[str]) -> dict:
+def parse_overrides(items: list[str]) -> dict:
+    """['model.dtype=bfloat16', 'batch_size=64'] -> {'train': {...}, 'env': {...}, 'model': {...}}."""
     import ast
     out = {"train": {}, "env": {}, "model": {}}
     for item in items:
@@ -159,7 +160,7 @@ def main(argv=None) -> int:
     for s in (int(x) for x in args.seeds.split(",") if x):
         try:
             row = profile(args.preset, s, args.updates, args.repeats, args.chunk, args.trace,
-                          args.trace_calls, _overrides(args.set))
+                          args.trace_calls, parse_overrides(args.set))
         except Exception as e:  # noqa: BLE001 - OOM at a large seed count: keep the others
             row = {"seeds": s, "error": f"{type(e).__name__}: {str(e)[:300]}"}
         report["results"].append(row)

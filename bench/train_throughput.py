@@ -101,13 +101,15 @@ def bench_fast(chunks: int) -> dict:
             "updates_per_s": it * c.updates_per_step / per_chunk, "compile_s": compile_s}
 
 
-def bench_paper(seeds: int, steps: int) -> dict:
+def bench_paper(seeds: int, steps: int, overrides: dict | None = None) -> dict:
     import numpy as np
 
     from train import train_config as tc
     from train import loop
     base = tc.preset("paper")
-    c = tc.build(base, {"seeds": seeds, "total_steps": steps, "progress": False})
+    o = overrides or {}
+    c = tc.build(base, {"seeds": seeds, "total_steps": steps, "progress": False, **o.get("train", {})},
+                 o.get("env", {}), o.get("model", {}))
     t0 = _now()
     prog = loop.get_program(c)
     state = prog.init()
@@ -168,6 +170,9 @@ def main(argv=None) -> int:
                    help="skip phases that would start after this many seconds")
     p.add_argument("--base", default="paper",
                    help="preset the env/update phases start from (smoke: a quick CPU check)")
+    p.add_argument("--set", nargs="*", default=[], metavar="[env.|model.]FIELD=VALUE",
+                   help="config overrides of the paper phase, e.g. two_encoder_passes=True "
+                        "model.dtype=bfloat16")
     p.add_argument("--out", default="bench/train_throughput.json")
     args = p.parse_args(argv)
 
@@ -214,7 +219,9 @@ def main(argv=None) -> int:
                   lambda s=s, layout=layout: bench_updates(paper, s, layout, args.updates,
                                                            args.repeats))
     phase("fast", lambda: bench_fast(args.chunks))
-    phase("paper", lambda: bench_paper(args.paper_seeds, args.paper_steps))  # longest: last
+    from profile_train import parse_overrides
+    phase("paper", lambda: bench_paper(args.paper_seeds, args.paper_steps,
+                                       parse_overrides(args.set)))  # longest: last
     report["total_s"] = _now() - t_start
     Path(args.out).write_text(json.dumps(report, indent=1))
     print_table(report)

@@ -23,7 +23,7 @@ from flax import struct
 from envs.mjx_import import mjx
 
 from envs.camera import FisheyeCamera
-from envs.collision import footprint_clearance
+from envs.collision import footprint_clearance, point_clearance
 from envs.env_config import EnvConfig
 from envs.mjcf import build_model
 from envs.raycast import Renderer
@@ -117,8 +117,41 @@ class NavEnv:
         pose, goal = self.sampler.sample(k_episode)
         return self.reset_to(key, pose, goal)
 
+    def check_episode(self, pose, goal_xy) -> None:
+        """GTRLError unless pose (x, y, yaw) is a free start (footprint clearance at least
+        collision_margin, inside the bounds) and goal (x, y) a free point inside the bounds.
+        Host-side numpy: call it outside jit (`reset_to` does, for concrete arrays)."""
+        import numpy as np
+        pose, goal = np.asarray(pose, np.float64), np.asarray(goal_xy, np.float64)
+        if pose.shape != (3,) or goal.shape != (2,):
+            raise GTRLError(f"reset_to needs pose (x, y, yaw) and goal (x, y), got shapes "
+                            f"{pose.shape} and {goal.shape}")
+        if not (np.isfinite(pose).all() and np.isfinite(goal).all()):
+            raise GTRLError(f"reset_to: pose {pose.tolist()} or goal {goal.tolist()} is not finite")
+        cfg, world = self.config, self.world
+        xmin, ymin, xmax, ymax = world.bounds
+        clear = float(footprint_clearance(self.arrays, pose, cfg.footprint_length,
+                                          cfg.footprint_width, xp=np))
+        if clear < cfg.collision_margin:
+            raise GTRLError(f"reset_to: the start pose {pose.round(3).tolist()} is "
+                            f"{'inside an obstacle or outside' if clear <= 0 else 'too close to'} "
+                            f"the walls/obstacles of world {world.name!r} (footprint clearance "
+                            f"{clear:.3f} m < collision_margin {cfg.collision_margin} m); pick a "
+                            f"free pose (env.reset(key) samples one)")
+        if not (xmin < goal[0] < xmax and ymin < goal[1] < ymax):
+            raise GTRLError(f"reset_to: the goal {goal.round(3).tolist()} lies outside world "
+                            f"{world.name!r} (x {xmin}..{xmax}, y {ymin}..{ymax})")
+        if float(point_clearance(self.arrays, goal[0], goal[1], xp=np)) <= 0:
+            raise GTRLError(f"reset_to: the goal {goal.round(3).tolist()} lies inside an "
+                            f"obstacle of world {world.name!r}")
+
     def reset_to(self, key, pose, goal_xy) -> State:
-        """A new episode at pose (x, y, yaw) with goal (x, y); the pose is not checked."""
+        """A new episode at pose (x, y, yaw) with goal (x, y). Concrete (non-traced) arrays are
+        checked first (`check_episode`: a clear GTRLError for a start inside an obstacle or a
+        goal outside the world); under jit nothing can be checked, so call `check_episode`
+        on the host first (or use `reset`, which samples free ones)."""
+        if not any(isinstance(a, jax.core.Tracer) for a in (pose, goal_xy)):
+            self.check_episode(pose, goal_xy)
         pose = jnp.asarray(pose, jnp.float32).at[2].set(wrap_angle(jnp.asarray(pose, jnp.float32)[2]))
         goal = jnp.asarray(goal_xy, jnp.float32)
         key, k_noise = jax.random.split(key)

@@ -7,8 +7,9 @@ Token 0 is the readout (GoT's goal token, the class-token ViT's class token), to
 image patches, P = rows*cols numbered row-major (patch r*cols + c). The mean-pool ViT has no
 token 0 (T = P), so functions that need a readout refuse it when told `patches=P`.
 
-numpy and matplotlib only (networkx inside `attention_flow`); `perturb_attention` also runs on
-jax.numpy arrays inside a jitted forward pass (pass `xp=jax.numpy`).
+numpy and matplotlib only (networkx inside `attention_flow`). `perturb_attention` is
+re-exported from gtrl_jax.attention_perturbation (its one definition, which the encoders apply
+in their forward pass); it runs on numpy or, with `xp=jax.numpy`, inside a jitted function.
 """
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from gtrl_jax.attention_perturbation import perturb_attention
 
 __all__ = ["readout_attention", "gini", "shannon", "rollout", "attention_flow", "patch_map",
            "attention_figure", "save_attention_grid", "perturb_attention"]
@@ -307,34 +310,3 @@ def save_attention_grid(rows: Sequence[dict], path) -> Path:
         os.unlink(tmp)
         raise
     return path
-
-
-def perturb_attention(weights, threshold: float = 0.995, mode: str = "scale", factor: float = 0.1,
-                      average=None, k: int = 1, *, xp: Any = np):
-    """The paper's perturbation of softmax attention weights (any shape, last axis = keys).
-
-    mode="scale": every weight > threshold becomes factor * weight.
-    mode="average": every weight > threshold becomes `average` at the same position, an array
-        broadcastable to `weights`, e.g. the running mean of that attention entry over the
-        episode's steps so far (the caller keeps it; this function is stateless).
-    mode="topk": the k largest weights of each row (ties broken by lowest key index) become
-        factor * weight whatever their value, `threshold` unused: the relative variant the
-        study reports separately for models where no weight exceeds 0.995 (numpy >= 2, for
-        the stable argsort).
-    Rows are NOT renormalised: the paper only says the weights are replaced, so perturbed rows
-    no longer sum to 1. `xp` is numpy or jax.numpy; the result is computed with xp.where only
-    (no Python branching on array values), so it runs inside a jitted Flax forward pass.
-    """
-    w = xp.asarray(weights)
-    if mode == "scale":
-        return xp.where(w > threshold, factor * w, w)
-    if mode == "average":
-        if average is None:
-            raise ValueError("mode='average' needs `average`, an array broadcastable to weights")
-        return xp.where(w > threshold, xp.asarray(average, dtype=w.dtype), w)
-    if mode == "topk":
-        if not 1 <= k <= w.shape[-1]:
-            raise ValueError(f"k must be in 1..{w.shape[-1]} (keys per row), got {k}")
-        rank = xp.argsort(xp.argsort(-w, axis=-1, stable=True), axis=-1, stable=True)
-        return xp.where(rank < k, factor * w, w)
-    raise ValueError(f"mode must be 'scale', 'average' or 'topk', got {mode!r}")

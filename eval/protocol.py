@@ -52,9 +52,19 @@ def rollout(env, nets, params, keys, max_steps: int):
 _RUNNERS: dict = {}
 
 
+def _identity(env, nets) -> tuple:
+    """What a compiled rollout depends on: the world and env config, the network config and
+    image shape (equal ones compile to the same program), else the objects themselves."""
+    env_id = (env.world, env.config) if hasattr(env, "world") and hasattr(env, "config") else id(env)
+    nets_id = ((type(nets).__name__, nets.config, getattr(nets, "image_shape", None))
+               if hasattr(nets, "config") else id(nets))
+    return env_id, nets_id
+
+
 def _runner(env, nets, max_steps, jit_options):
-    """One jitted rollout per (env, networks, horizon): every agent reuses its compilation."""
-    key = (id(env), id(nets), max_steps, repr(jit_options))
+    """One jitted rollout per (world + env config, network config, horizon): every agent, and
+    every policy of the same architecture (GoT-SAC and GTRL, say), reuses its compilation."""
+    key = (*_identity(env, nets), max_steps, repr(jit_options))
     if key not in _RUNNERS:
         _RUNNERS[key] = (env, nets, jax.jit(lambda p, k: rollout(env, nets, p, k, max_steps),
                                             **(jit_options or {})))
@@ -125,14 +135,19 @@ def format_table(results: list[dict], labels: list[str]) -> str:
     return "\n".join(lines)
 
 
+def json_ready(x):
+    """A payload with NaN/inf as null (strict JSON), tuples as lists."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_ready(v) for v in x]
+    return x
+
+
 def write_json(path, payload) -> None:
-    def clean(x):
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, list):
-            return [clean(v) for v in x]
-        return x
-    with open(path, "w") as f:
-        json.dump(clean(payload), f, indent=1)
+    """Write `payload` as JSON, atomically (temp file + rename), NaN/inf as null."""
+    from gtrl_jax.policy_file import write_atomic
+    text = json.dumps(json_ready(payload), indent=1)
+    write_atomic(path, lambda f: f.write(text.encode()))

@@ -21,7 +21,8 @@ from gtrl_common.errors import GTRLError
 from gtrl_jax import policy_file
 
 
-def record_episodes(env, nets, params, keys, max_steps: int) -> list[dict]:
+def record_episodes(env, nets, params, keys, max_steps: int,
+                    jit_options: dict | None = None) -> list[dict]:
     """Deterministic episodes from `keys` with per-step frame, pose and (GoT/ViT) readout
     attention over the patches (head mean of the last block); one dict per episode."""
     import jax
@@ -44,7 +45,7 @@ def record_episodes(env, nets, params, keys, max_steps: int) -> list[dict]:
         return {"frame": state.obs["image"][..., -ch:], "pose": state.info["pose"],
                 "goal": state.obs["goal"], "attention": attention}
 
-    run = jax.jit(lambda k: run_episodes(env, k, max_steps, policy, record))
+    run = jax.jit(lambda k: run_episodes(env, k, max_steps, policy, record), **(jit_options or {}))
     out = jax.tree_util.tree_map(np.asarray, run(keys))
     episodes = []
     for e in range(keys.shape[0]):
@@ -137,7 +138,9 @@ def episode_frames(run_dir, world: str | None = None, episodes: int = 4, agent: 
     env = make_env(world, cfg.env)
     nets = make_networks(cfg.model, cfg.image_shape)
     keys = protocol.evaluation_keys(world, 1, episodes).reshape(-1, 2)
-    recorded = record_episodes(env, nets, params, keys, cfg.env.max_steps)
+    from train.loop import fast_compile_options
+    recorded = record_episodes(env, nets, params, keys, cfg.env.max_steps,
+                               fast_compile_options(cfg.fast_compile))
     return draw_episodes(env.world, recorded, cfg.model.grid, cfg.env.dt, progress)
 
 

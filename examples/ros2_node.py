@@ -1,11 +1,14 @@
 """ROS 2 node that drives a robot with an exported GTRL policy (numpy only + rclpy).
 
-    python examples/ros2_node.py --policy policy.npz --goal 3.0 -2.0 \
+    python examples/ros2_node.py --policy policy.npz --goals 3.0 -2.0 \
         --image-topic /camera/image_raw --odom-topic /odom
+    python examples/ros2_node.py --policy policy.npz --goals 2 0  4 2  2 4  0 2   # a loop
 
 Subscribes to a camera (sensor_msgs/Image, rgb8 or bgr8) and odometry (nav_msgs/Odometry) with
-sensor-data QoS, and publishes geometry_msgs/Twist on /cmd_vel at 10 Hz through `RobotLoop`,
-which sends zero velocity when either input is older than --stale-after seconds or anything fails.
+sensor-data QoS, and publishes geometry_msgs/Twist on /cmd_vel through `RobotLoop` at the
+policy's training rate (its metadata's control period: 5 Hz for dt = 0.2 s; another --rate is
+refused unless --override-rate), stopping at each goal in turn; zero velocity when either input
+is older than --stale-after seconds or anything fails.
 rclpy is imported here only, so the rest of the runtime needs no ROS.
 """
 from __future__ import annotations
@@ -23,14 +26,21 @@ from gtrl_jax.robot import RobotLoop
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", required=True, help="policy.npz written by `gtrl export`")
-    ap.add_argument("--goal", type=float, nargs=2, required=True, metavar=("X", "Y"),
-                    help="goal point in the odometry frame, metres")
+    ap.add_argument("--goals", type=float, nargs="+", required=True, metavar="X Y",
+                    help="goal points in the odometry frame, metres (x1 y1 x2 y2 ...), in order")
     ap.add_argument("--image-topic", default="/camera/image_raw")
     ap.add_argument("--odom-topic", default="/odom")
     ap.add_argument("--cmd-topic", default="/cmd_vel")
-    ap.add_argument("--rate", type=float, default=10.0, help="decisions per second")
+    ap.add_argument("--rate", type=float, default=None,
+                    help="decisions per second (default: the policy's training rate)")
+    ap.add_argument("--override-rate", action="store_true",
+                    help="run at --rate even though the policy was trained at another rate")
+    ap.add_argument("--pause", type=float, default=1.0, help="seconds of zero velocity at a goal")
     ap.add_argument("--stale-after", type=float, default=0.5, help="seconds before an input is stale")
     args = ap.parse_args(argv)
+    if len(args.goals) % 2:
+        ap.error("--goals takes x y pairs")
+    goals = [tuple(args.goals[i:i + 2]) for i in range(0, len(args.goals), 2)]
 
     import rclpy  # only here: the runtime itself never needs ROS
     from geometry_msgs.msg import Twist
@@ -77,10 +87,20 @@ def main(argv=None) -> int:
         msg.linear.x, msg.angular.z = float(v), float(omega)
         pub.publish(msg)
 
-    loop = RobotLoop(policy, lambda: get("frame"), lambda: get("pose"), send, args.goal,
-                     rate_hz=args.rate, stale_after_s=args.stale_after, clock=now,
+    loop = RobotLoop(policy, lambda: get("frame"), lambda: get("pose"), send, goals=goals,
+                     rate_hz=args.rate, override_rate=args.override_rate, pause_s=args.pause,
+                     stale_after_s=args.stale_after, clock=now,
                      on_error=lambda e: node.get_logger().warn(str(e), throttle_duration_sec=1.0))
-    node.create_timer(1.0 / args.rate, loop.tick)
+    legs_logged = [0]
+
+    def tick() -> None:
+        loop.tick()
+        for leg in loop.legs[legs_logged[0]:]:
+            node.get_logger().info(f"reached goal {leg['goal']}: {leg['distance_m']:.2f} m in "
+                                   f"{leg['time_s']:.1f} s")
+        legs_logged[0] = len(loop.legs)
+
+    node.create_timer(loop.period, tick)
     try:
         rclpy.spin(node)
     except KeyboardInterrupt:

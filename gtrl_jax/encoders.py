@@ -20,6 +20,13 @@ ViT: t_0 = learned class token (or no extra token with mean pooling); latent = [
 Linear(goal)]. `apply(..., return_attention=True)` gives (latent, attention), attention a
 tuple with one (B, heads, T, T) array per block from the same forward pass.
 
+Attention perturbation (the paper's study; gtrl_jax/attention_perturbation.py): GoT and ViT
+take an optional `perturbation` field; each selected block replaces A by perturbation(A) before
+A multiplies v, and `return_attention=True` then returns the attention AFTER perturbation
+(what the block really used; compare with an unperturbed model's to see where the rule fired).
+With perturbation=None (the default) the traced program is exactly the unperturbed one: the
+choice is made in Python at trace time and adds no operation.
+
 Init as the reference PyTorch code: Xavier-uniform Linear weights, PyTorch-default biases
 U(±1/sqrt(fan_in)), PyTorch-default Conv2d weights/biases U(±1/sqrt(fan_in)), position
 embeddings and class token N(0, 1), LayerNorm scale 1 / bias 0.
@@ -34,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from gtrl_common.errors import GTRLError
+from gtrl_jax.attention_perturbation import AttentionPerturbation
 from gtrl_jax.weight_folding import sincos_posemb  # numpy; shared with the robot runtime
 from gtrl_jax.model_config import ModelConfig
 
@@ -48,18 +56,34 @@ def _torch_uniform(key, shape, fan_in, dtype=jnp.float32):
 
 
 class Linear(nn.Module):
-    """y = x W + b with the reference init (Xavier-uniform W, PyTorch-default b)."""
+    """y = x W + b with the reference init (Xavier-uniform W, PyTorch-default b). Parameters
+    are float32; with `dtype` bfloat16 the product runs on bfloat16 inputs (the GPU's tensor
+    cores accumulate in float32) and y is bfloat16."""
     features: int
     use_bias: bool = True
+    dtype: jnp.dtype | None = None
 
     @nn.compact
     def __call__(self, x):
         fan_in = x.shape[-1]
         kernel = self.param("kernel", nn.initializers.xavier_uniform(), (fan_in, self.features))
+        if self.dtype is not None:
+            x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
         y = jnp.dot(x, kernel)
         if self.use_bias:
-            y = y + self.param("bias", _torch_uniform, (self.features,), fan_in)
+            bias = self.param("bias", _torch_uniform, (self.features,), fan_in)
+            y = y + (bias if self.dtype is None else bias.astype(self.dtype))
         return y
+
+
+def compute_dtype(cfg: ModelConfig):
+    """None (float32 throughout, the paper's) or jnp.bfloat16 for ModelConfig.dtype."""
+    return None if cfg.dtype == "float32" else jnp.bfloat16
+
+
+def _as(x, dtype, compute):
+    """x cast to dtype in mixed precision; untouched (no op in the program) in float32."""
+    return x if compute is None else x.astype(dtype)
 
 
 class Conv(nn.Module):
@@ -128,62 +152,85 @@ def _layer_norm(cfg: ModelConfig, name: str):
 
 
 class Block(nn.Module):
-    """Pre-norm transformer block; returns (tokens, attention (B, heads, T, T))."""
+    """Pre-norm transformer block; returns (tokens, attention (B, heads, T, T)).
+
+    With `perturbation`, the softmax output is perturbed before it mixes v, and the returned
+    attention is the perturbed one."""
     cfg: ModelConfig
+    perturbation: AttentionPerturbation | None = None
 
     @nn.compact
     def __call__(self, x):
         cfg = self.cfg
-        b, t, _ = x.shape
+        dt = compute_dtype(cfg)      # bfloat16: the products and the MLP activation; the
+        b, t, _ = x.shape            # residual stream, LayerNorms and softmax stay float32
         inner = cfg.heads * cfg.head_dim
-        qkv = Linear(3 * inner, use_bias=False, name="qkv")(_layer_norm(cfg, "ln1")(x))
+        qkv = Linear(3 * inner, use_bias=False, name="qkv", dtype=dt)(_layer_norm(cfg, "ln1")(x))
         q, k, v = (a.reshape(b, t, cfg.heads, cfg.head_dim) for a in jnp.split(qkv, 3, axis=-1))
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(cfg.head_dim)
-        attention = jax.nn.softmax(logits, axis=-1)
-        mixed = jnp.einsum("bhqk,bkhd->bqhd", attention, v).reshape(b, t, inner)
-        x = x + Linear(cfg.dim, name="out")(mixed)
-        h = Linear(cfg.mlp_dim, name="mlp_in")(_layer_norm(cfg, "ln2")(x))
+        attention = jax.nn.softmax(_as(logits, jnp.float32, dt), axis=-1)
+        if self.perturbation is not None:       # Python-level: None adds no op to the program
+            attention = self.perturbation(attention, jnp)
+        mixed = jnp.einsum("bhqk,bkhd->bqhd", _as(attention, dt, dt), v).reshape(b, t, inner)
+        x = x + _as(Linear(cfg.dim, name="out", dtype=dt)(mixed), jnp.float32, dt)
+        h = Linear(cfg.mlp_dim, name="mlp_in", dtype=dt)(_layer_norm(cfg, "ln2")(x))
         h = nn.gelu(h, approximate=not cfg.gelu_exact)
-        x = x + Linear(cfg.dim, name="mlp_out")(h)
+        x = x + _as(Linear(cfg.dim, name="mlp_out", dtype=dt)(h), jnp.float32, dt)
         return x, attention
 
 
-def _run_blocks(cfg: ModelConfig, x):
+def _run_blocks(cfg: ModelConfig, x, perturbation: AttentionPerturbation | None = None):
+    """All blocks in order; `perturbation` goes to the blocks it selects, None to the others."""
     attention = []
     for i in range(cfg.blocks):
-        x, a = Block(cfg, name=f"block_{i}")(x)
+        rule = perturbation if perturbation is not None and perturbation.applies_to(i) else None
+        x, a = Block(cfg, rule, name=f"block_{i}")(x)
         attention.append(a)
     return x, tuple(attention)
 
 
 class GoT(nn.Module):
-    """Goal-guided Transformer: the goal token at index 0 attends over the image patches."""
+    """Goal-guided Transformer: the goal token at index 0 attends over the image patches.
+
+    `perturbation`: optional attention perturbation (module docstring)."""
     cfg: ModelConfig
     image_shape: tuple[int, int, int]
+    perturbation: AttentionPerturbation | None = None
 
     @nn.compact
     def __call__(self, obs, return_attention: bool = False):
         cfg = self.cfg
         image, goal = check_observation(obs, cfg, self.image_shape)
+        if self.perturbation is not None:           # trace time; make_encoder checks too
+            self.perturbation.check_model(cfg, "got")
         goal_token = Linear(cfg.dim, name="goal_token")(goal)[:, None, :]
-        patches = Linear(cfg.dim, name="patch_embed")(patchify(image, cfg.grid))
+        dt = compute_dtype(cfg)
+        patches = _as(Linear(cfg.dim, name="patch_embed", dtype=dt)(patchify(image, cfg.grid)),
+                      jnp.float32, dt)
         pos = self.param("pos_embed", nn.initializers.normal(1.0), (cfg.tokens("got"), cfg.dim))
         x = jnp.concatenate([goal_token, patches], axis=1) + pos
-        x, attention = _run_blocks(cfg, x)
+        x, attention = _run_blocks(cfg, x, self.perturbation)
         latent = _layer_norm(cfg, "ln_out")(x[:, 0])
         return (latent, attention) if return_attention else latent
 
 
 class ViT(nn.Module):
-    """Goal-conditional ViT baseline: class token (or mean pool) readout, goal concatenated after."""
+    """Goal-conditional ViT baseline: class token (or mean pool) readout, goal concatenated after.
+
+    `perturbation`: optional attention perturbation (module docstring)."""
     cfg: ModelConfig
     image_shape: tuple[int, int, int]
+    perturbation: AttentionPerturbation | None = None
 
     @nn.compact
     def __call__(self, obs, return_attention: bool = False):
         cfg = self.cfg
         image, goal = check_observation(obs, cfg, self.image_shape)
-        x = Linear(cfg.dim, name="patch_embed")(patchify(image, cfg.grid))
+        if self.perturbation is not None:           # trace time; make_encoder checks too
+            self.perturbation.check_model(cfg, "vit")
+        dt = compute_dtype(cfg)
+        x = _as(Linear(cfg.dim, name="patch_embed", dtype=dt)(patchify(image, cfg.grid)),
+                jnp.float32, dt)
         if cfg.vit_posemb == "sincos":
             x = x + jnp.asarray(sincos_posemb(*cfg.grid, cfg.dim))
         if cfg.vit_pool == "cls":
@@ -192,7 +239,7 @@ class ViT(nn.Module):
         if cfg.vit_posemb == "learned":
             x = x + self.param("pos_embed", nn.initializers.normal(1.0),
                                (cfg.tokens("vit"), cfg.dim))
-        x, attention = _run_blocks(cfg, x)
+        x, attention = _run_blocks(cfg, x, self.perturbation)
         readout = x[:, 0] if cfg.vit_pool == "cls" else x.mean(axis=1)
         features = _layer_norm(cfg, "ln_out")(readout)
         latent = jnp.concatenate([features, Linear(cfg.goal_embed_dim, name="goal_embed")(goal)],
@@ -223,10 +270,18 @@ _ENCODERS = {"got": GoT, "vit": ViT, "convnet": ConvNet}
 
 
 def make_encoder(cfg: ModelConfig, image_shape: tuple[int, int, int],
-                 kind: str | None = None) -> nn.Module:
+                 kind: str | None = None,
+                 perturbation: AttentionPerturbation | None = None) -> nn.Module:
     """The Flax encoder of `kind` (default: cfg.encoder) for images of (H, W, C·K);
-    `.apply({'params': p}, obs)`."""
+    `.apply({'params': p}, obs)`. `perturbation` (GoT / ViT only; GTRLError for the ConvNet
+    or blocks the model lacks) perturbs its attention; parameters are the same either way."""
     kind = cfg.encoder if kind is None else kind
     image_shape = tuple(int(v) for v in image_shape)
     cfg.check_encoder(kind, image_shape)
-    return _ENCODERS[kind](cfg, image_shape)
+    if perturbation is None:
+        return _ENCODERS[kind](cfg, image_shape)
+    if not isinstance(perturbation, AttentionPerturbation):
+        raise GTRLError(f"perturbation must be an AttentionPerturbation or None, got "
+                        f"{type(perturbation).__name__}")
+    perturbation.check_model(cfg, kind)
+    return _ENCODERS[kind](cfg, image_shape, perturbation)

@@ -70,30 +70,60 @@ def _q(nets, params, obs, action, layout):
 
 
 def critic_loss(critic_params, params, target_params, alpha, batch, key, nets, gamma,
-                layout: str):
+                layout: str, two_passes: bool = False):
     """L_Q as a function of the critic-trained params (see `critic_keys`).
 
     The next action comes from the current actor, the bootstrap value from the target critic.
-    Returns (loss, aux) with aux = {"q": Q1(s, a), "target": y}, both (B,).
+    Returns (loss, aux) with aux = {"q": Q1(s, a), "target": y, "latent": the obs latent with
+    its gradient stopped (shared layout)}, q and target (B,).
+
+    `two_passes` (shared layout only): two encoder passes instead of three here (and four per
+    update): the next action is sampled from the actor head on the TARGET encoder's latent of
+    s' (the one the target Q heads read; the target encoder is the online one averaged over
+    the last ~1/τ updates) instead of a separate online pass over s', and the returned latent
+    of s serves the actor loss (`actor_loss(..., latent=)`).
     """
     online = {**params, **critic_params}
-    next_latent = jax.lax.stop_gradient(nets.encode(params, batch.next_obs))
-    mean, log_std = nets.actor(params, next_latent)
-    next_action, next_logp = distributions.sample(key, mean, log_std)
-    tq1, tq2 = _q(nets, {**params, **target_params}, batch.next_obs, next_action, layout)
+    target_net = {**params, **target_params}
+    if two_passes and layout == "shared":
+        next_latent = jax.lax.stop_gradient(nets.encode(target_net, batch.next_obs))
+        mean, log_std = nets.actor(params, next_latent)
+        next_action, next_logp = distributions.sample(key, mean, log_std)
+        tq1, tq2 = nets.critic(target_net, None, next_action, latent=next_latent)
+    else:
+        next_latent = jax.lax.stop_gradient(nets.encode(params, batch.next_obs))
+        mean, log_std = nets.actor(params, next_latent)
+        next_action, next_logp = distributions.sample(key, mean, log_std)
+        tq1, tq2 = _q(nets, target_net, batch.next_obs, next_action, layout)
     target = jax.lax.stop_gradient(td_target(batch.reward, batch.terminal, tq1, tq2,
                                              next_logp, alpha, gamma))
-    q1, q2 = _q(nets, online, batch.obs, batch.action, layout)
-    return twin_mse(q1, q2, target), {"q": q1, "target": target}
+    latent = nets.encode(online, batch.obs) if layout == "shared" else None
+    q1, q2 = nets.critic(online, batch.obs, batch.action, latent=latent)
+    aux = {"q": q1, "target": target}
+    if latent is not None:
+        aux["latent"] = jax.lax.stop_gradient(latent)
+    return twin_mse(q1, q2, target), aux
 
 
-def actor_loss(actor_params, params, alpha, obs, key, nets, layout: str):
-    """L_π as a function of the actor-trained params (see `actor_keys`); aux = {"logp": log π}."""
+def actor_loss(actor_params, params, alpha, obs, key, nets, layout: str, latent=None,
+               bc_weight=None, data_action=None):
+    """L_π as a function of the actor-trained params (see `actor_keys`); aux = {"logp": log π}.
+    `latent`: the critic loss's stop-gradient latent of obs (shared layout, two passes), else
+    obs is encoded here. `bc_weight` w > 0 adds w · mean|Q| · mean ||tanh(μ(s)) − a||² with a
+    the replay's action (TD3+BC's behaviour term with its Q-scale normalisation: w = 1/2.5 is
+    TD3+BC's α = 2.5), which keeps a hot-started actor near the data while the critic is still
+    poor away from it."""
     online = {**params, **actor_params}
-    latent = nets.encode(online, obs)
+    if latent is None:
+        latent = nets.encode(online, obs)
     if layout == "shared":
         latent = jax.lax.stop_gradient(latent)     # the critic loss alone trains the encoder
     mean, log_std = nets.actor(online, latent)
     action, logp = distributions.sample(key, mean, log_std)
     q1, q2 = nets.critic(online, obs, action, latent=latent if layout == "shared" else None)
-    return policy_objective(logp, q1, q2, alpha), {"logp": logp}
+    loss = policy_objective(logp, q1, q2, alpha)
+    if bc_weight is not None:
+        q_scale = jax.lax.stop_gradient(jnp.mean(jnp.abs(jnp.minimum(q1, q2))))
+        behaviour = jnp.mean(jnp.sum(jnp.square(jnp.tanh(mean) - data_action), axis=-1))
+        loss = loss + bc_weight * q_scale * behaviour
+    return loss, {"logp": logp}

@@ -82,6 +82,10 @@ class ModelConfig:
     critic owns an encoder (reference code)."""
     critic_encoder: Literal["got", "vit", "convnet"] = "convnet"
     """Encoder kind of the critic in the separate layout (reference code: convnet)."""
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    """Transformer compute precision: bfloat16 runs the matmuls and the MLP activation in
+    bf16 (parameters, optimiser, residual stream, LayerNorm, softmax and log-probs stay
+    float32); exports and the robot runtime are float32 either way."""
 
     def __post_init__(self):
         check(self.encoder in ENCODERS, f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
@@ -91,6 +95,8 @@ class ModelConfig:
               f"critic_encoder must be one of {ENCODERS}, got {self.critic_encoder!r}")
         check(self.vit_pool in ("cls", "mean"),
               f"vit_pool must be 'cls' or 'mean', got {self.vit_pool!r}")
+        check(self.dtype in ("float32", "bfloat16"),
+              f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
         check(self.vit_posemb in ("learned", "sincos"),
               f"vit_posemb must be 'learned' or 'sincos', got {self.vit_posemb!r}")
         for name in ("dim", "heads", "head_dim", "mlp_dim", "goal_embed_dim", "conv_kernel", "conv_stride",

@@ -29,6 +29,13 @@ Parameter tree (names are stable: '/'-joined they are the keys of the numpy expo
   actor/     hidden_<i>/{kernel,bias}, mean/{kernel,bias}, log_std/{kernel,bias}
   critic/    q1/{hidden_<i>, out}, q2/{hidden_<i>, out}   (input: concat(latent, action))
 Kernels are (in, out): y = x @ kernel + bias.
+
+Attention perturbation (the paper's perturbation study): `make_networks(cfg, image_shape,
+attention_perturbation=AttentionPerturbation("scale"))` builds the same networks (same
+parameter tree, so any checkpoint's params fit) whose actor encoder perturbs its attention
+(gtrl_jax/attention_perturbation.py): `deterministic_action`, `encode` (whose attention is then
+the perturbed one) and, with the shared layout, `critic` all see it; a separate critic encoder
+does not. None (default) gives exactly today's programs.
 """
 from __future__ import annotations
 
@@ -39,6 +46,7 @@ import jax
 import jax.numpy as jnp
 
 from gtrl_jax import distributions
+from gtrl_jax.attention_perturbation import AttentionPerturbation
 from gtrl_jax.encoders import Linear, dummy_observation, make_encoder
 from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
@@ -90,6 +98,7 @@ class Networks:
     actor_head: ActorHead
     critic_head: TwinCritic
     critic_encoder: nn.Module | None
+    attention_perturbation: AttentionPerturbation | None = None
 
     @property
     def latent_dim(self) -> int:
@@ -153,16 +162,19 @@ class Networks:
         return distributions.sample(key, mean, log_std)
 
 
-def make_networks(cfg: ModelConfig, image_shape: tuple[int, int, int]) -> Networks:
+def make_networks(cfg: ModelConfig, image_shape: tuple[int, int, int],
+                  attention_perturbation: AttentionPerturbation | None = None) -> Networks:
     """Build the encoder, actor head, twin critic (and the critic's own encoder if separate)
     for observations whose image is uint8 (H, W, C·K) = image_shape (the env's
-    `observation_size["image"]`)."""
+    `observation_size["image"]`). `attention_perturbation`: applied in the actor encoder's
+    blocks (module docstring); GTRLError for a ConvNet encoder."""
     if not isinstance(cfg, ModelConfig):
         raise GTRLError(f"make_networks needs a ModelConfig, got {type(cfg).__name__}")
     cfg.check_image(tuple(image_shape))
     image_shape = tuple(int(v) for v in image_shape)
     critic_encoder = (make_encoder(cfg, image_shape, cfg.critic_encoder)
                       if cfg.critic_layout == "separate" else None)
-    return Networks(config=cfg, image_shape=image_shape, encoder=make_encoder(cfg, image_shape),
+    encoder = make_encoder(cfg, image_shape, perturbation=attention_perturbation)
+    return Networks(config=cfg, image_shape=image_shape, encoder=encoder,
                     actor_head=ActorHead(cfg), critic_head=TwinCritic(cfg),
-                    critic_encoder=critic_encoder)
+                    critic_encoder=critic_encoder, attention_perturbation=attention_perturbation)

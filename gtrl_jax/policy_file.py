@@ -96,8 +96,8 @@ def image_shape(meta: dict) -> tuple[int, int, int]:
 
 def policy_meta(model: dict, camera, fmt: str = FORMAT, source: str = "") -> dict:
     """The metadata of a new file: `model` the ModelConfig fields; `camera` anything with the
-    env's image_height, image_width, channels, frames, v_max, omega_max and lambda_goal (an
-    EnvConfig) — what the runtime must match."""
+    env's image_height, image_width, channels, frames, v_max, omega_max, lambda_goal, dt and
+    goal_radius (an EnvConfig) — what the runtime must match."""
     geometry = {k: int(getattr(camera, k)) for k in IMAGE_FIELDS}
     return {"format": fmt, "format_version": FORMAT_VERSION, "model": {**model, **geometry},
             **geometry, "ln_eps": model.get("ln_eps"),
@@ -105,6 +105,10 @@ def policy_meta(model: dict, camera, fmt: str = FORMAT, source: str = "") -> dic
             "goal_lambda": float(camera.lambda_goal), "v_max": float(camera.v_max),
             "omega_max": float(camera.omega_max),
             "action_mapping": "v = (a0 + 1) / 2 * v_max; omega = a1 * omega_max",
+            # what a robot runtime must match: decide every dt (the frame stack spans
+            # (frames - 1) * dt), and the goal radius ξ the policy was trained to stop within
+            "control_period_s": float(camera.dt), "frame_spacing_s": float(camera.dt),
+            "goal_radius": float(camera.goal_radius),
             "source": str(source)}
 
 

@@ -4,9 +4,10 @@
 - `resize_frame(frame, height, width)`: area/bilinear resize of a camera frame to the policy's size.
 - `FrameStacker`: keeps the K most recent frames, newest in the last channels; the first frame
   after `reset()` is repeated K times, exactly as the simulator does at episode start.
-- `RobotLoop`: calls user callables at a fixed rate and sends zero velocity when the inputs are
-  stale, anything raises, or the policy's command is not finite or outside the export's action
-  range, so a robot never keeps driving on an old or a nonsensical command.
+- `RobotLoop`: calls user callables at the policy's training rate (from its metadata), stops at
+  each goal of a goal queue, and sends zero velocity when the inputs are stale, anything raises,
+  or the policy's command is not finite or outside the export's action range, so a robot never
+  keeps driving on an old or a nonsensical command.
 """
 from __future__ import annotations
 
@@ -104,46 +105,114 @@ class FrameStacker:
 
 
 class RobotLoop:
-    """Fixed-rate sense → act → command loop that fails safe.
+    """Fixed-rate sense → act → command loop that fails safe and stops at its goals.
 
     get_frame() -> (rgb uint8 (h, w, 3), timestamp_s); get_pose() -> ((x, y, yaw), timestamp_s);
-    send_command(v, omega). Timestamps are on `clock`'s time base (default time.monotonic). Inputs
-    older than `stale_after_s` or any exception → `send_command(0, 0)` for that tick.
+    send_command(v, omega). Timestamps are on `clock`'s time base (default time.monotonic).
+
+    - Rate: the policy's control period from its metadata (the env's dt: the 4-frame stack and
+      each command span what they spanned in training). Another `rate_hz` raises ValueError
+      unless `override_rate=True` (then the stack spans rate-scaled time: the policy never saw
+      that).
+    - Goals: `goals` = [(x, y), ...] visited in order (or one `goal_xy`); a goal counts as
+      reached within `goal_radius` (default: the training goal radius ξ from the metadata): the
+      loop sends zero velocity, records the leg (`legs`: distance driven, time taken), waits
+      `pause_s` with zero velocity, restarts the frame stack (as at an episode start) and heads
+      for the next goal. After the last goal it only sends zeros (`done` is True).
+    - Safety: inputs older than `stale_after_s`, any exception, or a command that is not finite
+      or outside the export's action range → `send_command(0, 0)` for that tick.
     """
 
     def __init__(self, policy, get_frame: Callable, get_pose: Callable, send_command: Callable,
-                 goal_xy, rate_hz: float = 10.0, stale_after_s: float = 0.5,
+                 goal_xy=None, *, goals=None, rate_hz: float | None = None,
+                 override_rate: bool = False, goal_radius: float | None = None,
+                 pause_s: float = 1.0, stale_after_s: float = 0.5,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep, on_error: Callable | None = None):
-        if not rate_hz > 0 or not stale_after_s > 0:
-            raise ValueError(f"rate_hz ({rate_hz}) and stale_after_s ({stale_after_s}) must be > 0")
-        self.policy, self.get_frame, self.get_pose = policy, get_frame, get_pose
-        self.send_command, self.goal_xy = send_command, np.asarray(goal_xy, np.float64)
-        self.period, self.stale_after_s = 1.0 / rate_hz, stale_after_s
-        self.clock, self.sleep, self.on_error = clock, sleep, on_error
         meta = policy.meta
+        self.period = self.control_period(meta, rate_hz, override_rate)
+        if (goal_xy is None) == (goals is None):
+            raise ValueError("give exactly one of goal_xy=(x, y) or goals=[(x, y), ...]")
+        self.goals = [np.asarray(g, np.float64) for g in ([goal_xy] if goals is None else goals)]
+        if not self.goals or any(g.shape != (2,) or not np.isfinite(g).all() for g in self.goals):
+            raise ValueError(f"goals must be finite (x, y) points, got {goals or goal_xy}")
+        self.goal_radius = float(goal_radius if goal_radius is not None
+                                 else meta.get("goal_radius", 0.5))
+        if not (self.goal_radius > 0 and stale_after_s > 0 and pause_s >= 0):
+            raise ValueError(f"goal_radius ({self.goal_radius}) and stale_after_s "
+                             f"({stale_after_s}) must be > 0, pause_s ({pause_s}) >= 0")
+        self.policy, self.get_frame, self.get_pose = policy, get_frame, get_pose
+        self.send_command, self.stale_after_s, self.pause_s = send_command, stale_after_s, pause_s
+        self.clock, self.sleep, self.on_error = clock, sleep, on_error
         self.stacker = FrameStacker(meta["image_height"], meta["image_width"],
                                     meta["channels"], meta["frames"])
         self.lam = meta["goal_lambda"]
         # Commands outside the export's action mapping are refused (with float slack).
         self.v_max = float(meta.get("v_max", math.inf)) * (1 + 1e-6)
         self.omega_max = float(meta.get("omega_max", math.inf)) * (1 + 1e-6)
+        self.leg, self.legs = 0, []
+        self._leg_start, self._last_xy, self._driven, self._pause_until = None, None, 0.0, None
+
+    @staticmethod
+    def control_period(meta: dict, rate_hz: float | None, override: bool = False) -> float:
+        """Seconds per decision: the policy's training control period, checked against rate_hz."""
+        trained = meta.get("control_period_s")
+        if rate_hz is None:
+            if trained is None:
+                raise ValueError("this policy file does not record its control period (an "
+                                 "older export): pass rate_hz = 1 / the env's dt it was trained "
+                                 "with, e.g. rate_hz=5.0 for dt = 0.2 s")
+            return float(trained)
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if trained is not None and abs(rate_hz * trained - 1.0) > 1e-3 and not override:
+            raise ValueError(f"rate_hz {rate_hz} does not match the policy's training rate "
+                             f"{1 / trained:g} Hz (control period {trained} s): its frame stack "
+                             f"and commands would span other times than in training; leave "
+                             f"rate_hz out, or pass override_rate=True to run it anyway")
+        return 1.0 / rate_hz
+
+    @property
+    def done(self) -> bool:
+        return self.leg >= len(self.goals)
+
+    def _track(self, pose, now) -> bool:
+        """Leg bookkeeping for the pose just read; True when the current goal is reached."""
+        xy = np.asarray(pose[:2], np.float64)
+        if self._leg_start is None:
+            self._leg_start, self._driven = now, 0.0
+        elif self._last_xy is not None:
+            self._driven += float(np.hypot(*(xy - self._last_xy)))
+        self._last_xy = xy
+        if np.hypot(*(self.goals[self.leg] - xy)) > self.goal_radius:
+            return False
+        self.legs.append({"goal": self.goals[self.leg].tolist(), "distance_m": self._driven,
+                          "time_s": now - self._leg_start})
+        self.leg += 1
+        self._leg_start, self._pause_until = None, now + self.pause_s
+        self.stacker.reset()
+        return True
 
     def tick(self) -> tuple[float, float]:
         """One decision; returns the (v, ω) that was sent."""
+        v, omega = 0.0, 0.0
         try:
             now = self.clock()
-            frame, t_frame = self.get_frame()
-            pose, t_pose = self.get_pose()
-            if now - t_frame > self.stale_after_s or now - t_pose > self.stale_after_s:
-                raise TimeoutError(f"stale input: frame {now - t_frame:.3f}s, "
-                                   f"pose {now - t_pose:.3f}s old")
-            stack = self.stacker.push(frame)
-            v, omega = self.policy.act(stack, goal_state(pose, self.goal_xy, self.lam))
-            v, omega = float(v), float(omega)
-            if not (0.0 <= v <= self.v_max and abs(omega) <= self.omega_max):  # NaN fails too
-                raise FloatingPointError(f"policy command (v={v}, omega={omega}) is not finite "
-                                         f"or outside [0, {self.v_max}] x ±{self.omega_max}")
+            if not self.done and not (self._pause_until is not None and now < self._pause_until):
+                self._pause_until = None
+                frame, t_frame = self.get_frame()
+                pose, t_pose = self.get_pose()
+                if now - t_frame > self.stale_after_s or now - t_pose > self.stale_after_s:
+                    raise TimeoutError(f"stale input: frame {now - t_frame:.3f}s, "
+                                       f"pose {now - t_pose:.3f}s old")
+                if not self._track(pose, now):
+                    stack = self.stacker.push(frame)
+                    goal = goal_state(pose, self.goals[self.leg], self.lam)
+                    v, omega = (float(c) for c in self.policy.act(stack, goal))
+                    if not (0.0 <= v <= self.v_max and abs(omega) <= self.omega_max):  # NaN fails
+                        raise FloatingPointError(f"policy command (v={v}, omega={omega}) is not "
+                                                 f"finite or outside [0, {self.v_max}] x "
+                                                 f"±{self.omega_max}")
         except Exception as e:  # noqa: BLE001 — any failure must stop the robot
             v, omega = 0.0, 0.0
             if self.on_error is not None:
@@ -152,10 +221,11 @@ class RobotLoop:
         return v, omega
 
     def run(self, max_ticks: int | None = None) -> None:
-        """Tick at the fixed rate until max_ticks (None = forever); zero velocity on exit."""
+        """Tick at the fixed rate until every goal is reached or max_ticks (None = no limit);
+        zero velocity on exit."""
         n = 0
         try:
-            while max_ticks is None or n < max_ticks:
+            while (max_ticks is None or n < max_ticks) and not self.done:
                 start = self.clock()
                 self.tick()
                 n += 1

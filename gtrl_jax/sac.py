@@ -2,7 +2,9 @@
 
 Order as the reference code: the critic step uses the current α; the actor step reads the
 freshly updated critic; the temperature step uses the actor step's log-probs; then the
-target critic moves by τ (every `target_every` updates; the paper preset uses 1).
+target critic moves by τ (every `target_every` updates; the paper preset uses 1). With
+`actor_delay` > 0 the first that many updates move the critic only (actor and α stay), the
+critic warm-up of a hot start from a pre-trained actor.
 """
 from __future__ import annotations
 
@@ -29,6 +31,10 @@ class SACHyper:
     target_entropy: float = -2.0
     target_every: int = 1
     layout: str = "shared"
+    actor_delay: int = 0      # updates that move only the critic (a warm-up for hot starts)
+    two_passes: bool = False  # shared layout: 2 encoder forward passes per update, not 4
+    bc_weight: float = 0.0    # behaviour term of the actor loss (hot starts), fading out over
+    bc_decay: int = 1         #   bc_decay updates after the actor starts moving
 
     def __post_init__(self):
         for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
@@ -37,6 +43,9 @@ class SACHyper:
         check(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau}")
         check(self.target_every >= 1, f"target_every must be >= 1, got {self.target_every}")
         check(self.layout in ("shared", "separate"), f"unknown critic layout {self.layout!r}")
+        check(self.actor_delay >= 0, f"actor_delay must be >= 0, got {self.actor_delay}")
+        check(self.bc_weight >= 0 and self.bc_decay >= 1,
+              f"bc_weight must be >= 0 and bc_decay >= 1, got {self.bc_weight}, {self.bc_decay}")
 
 
 @struct.dataclass
@@ -86,12 +95,18 @@ def update(state: SACState, batch, key, nets, h: SACHyper):
 
     (c_loss, c_aux), c_grads = jax.value_and_grad(losses.critic_loss, has_aux=True)(
         _subset(state.params, ckeys), state.params, state.target_params, alpha, batch,
-        critic_key, nets, h.gamma, h.layout)
+        critic_key, nets, h.gamma, h.layout, h.two_passes)
     c_updates, critic_opt = critic_tx.update(c_grads, state.critic_opt)
     params = {**state.params, **optax.apply_updates(_subset(state.params, ckeys), c_updates)}
 
+    reused = c_aux.get("latent") if h.two_passes else None   # the pre-update encoder's latent
+    bc = None
+    if h.bc_weight > 0:
+        fade = 1.0 - (state.updates - h.actor_delay).astype(jnp.float32) / h.bc_decay
+        bc = h.bc_weight * jnp.clip(fade, 0.0, 1.0)
     (a_loss, a_aux), a_grads = jax.value_and_grad(losses.actor_loss, has_aux=True)(
-        _subset(params, akeys), params, alpha, batch.obs, actor_key, nets, h.layout)
+        _subset(params, akeys), params, alpha, batch.obs, actor_key, nets, h.layout, reused,
+        bc, batch.action)
     a_updates, actor_opt = actor_tx.update(a_grads, state.actor_opt)
     params = {**params, **optax.apply_updates(_subset(params, akeys), a_updates)}
 
@@ -100,6 +115,19 @@ def update(state: SACState, batch, key, nets, h: SACHyper):
                                                                  h.target_entropy)
     t_update, alpha_opt = alpha_tx.update(t_grad, state.alpha_opt)
     log_alpha = optax.apply_updates(state.log_alpha, t_update)
+    if h.actor_delay:
+        # Critic warm-up: for the first actor_delay updates the actor and α keep their values
+        # (a pre-trained actor must not follow a critic that has not learned its values yet),
+        # and so does the encoder the actor reads: in the shared layout the critic loss trains
+        # it, and a moving encoder degrades the pre-trained actor even while its head is frozen
+        # (bench/hot_start.py); the Q heads learn on the pre-trained features meanwhile.
+        keep = state.updates < h.actor_delay
+        frozen = tuple(dict.fromkeys(akeys + (("encoder",) if h.layout == "shared" else ())))
+        old = (_subset(state.params, frozen), state.actor_opt, state.log_alpha, state.alpha_opt)
+        new = (_subset(params, frozen), actor_opt, log_alpha, alpha_opt)
+        kept, actor_opt, log_alpha, alpha_opt = jax.tree_util.tree_map(
+            lambda o, n: jnp.where(keep, o, n), old, new)
+        params = {**params, **kept}
 
     updates = state.updates + 1
     moved = losses.polyak(state.target_params, _subset(params, ckeys), h.tau)

@@ -8,11 +8,21 @@ copy it (shutil.copytree) before changing it.
 Markers: `slow` marks the end-to-end tests (whole training runs, CLI pipelines, subprocesses),
 so that `pytest -m "not slow"` is the quick inner loop; CI and `make test` run everything.
 """
+import os
+import tempfile
+
 import pytest
 
 from train import loop
 from train import train_config as tc
 from train.run import train
+
+# One compilation cache for the session and its subprocesses (train.compile_cache): the same
+# program compiled in a subprocess (sharded run, SIGTERM, README blocks) loads from it.
+os.environ.setdefault("GTRL_COMPILE_CACHE", tempfile.mkdtemp(prefix="gtrl-xla-cache-"))
+from train import compile_cache  # noqa: E402
+
+compile_cache.enable()
 
 SMOKE = tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False})
 

@@ -232,7 +232,17 @@ def test_perturb_attention_jax_jit():
 def test_perturb_attention_topk_and_errors():
     out = perturb_attention(WEIGHTS[2], mode="topk", k=2)
     np.testing.assert_allclose(out, [0.0001, 0.0998, 0.0005, 0.0005], rtol=1e-6)
-    with pytest.raises(ValueError, match="average"):
-        perturb_attention(WEIGHTS, mode="average")
+    with pytest.raises(ValueError, match="k must"):
+        perturb_attention(WEIGHTS, mode="topk", k=5)
     with pytest.raises(ValueError, match="mode"):
         perturb_attention(WEIGHTS, mode="zero")
+
+
+def test_perturb_attention_is_the_model_packages():
+    # One definition: eval.attention re-exports the rule the encoders apply. Without an
+    # explicit `average`, the stateless rule (tests/test_perturbation.py checks its values).
+    from gtrl_jax import attention_perturbation
+
+    assert perturb_attention is attention_perturbation.perturb_attention
+    out = perturb_attention(WEIGHTS, mode="average")
+    np.testing.assert_array_equal(out != WEIGHTS, ABOVE)

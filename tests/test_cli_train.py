@@ -119,3 +119,26 @@ def test_init_drops_random_warmup_unless_asked(tmp_path, capsys):
     cfg = _printed_config(["--preset", "demo", "--out", str(tmp_path / "c")], capsys)
     assert cfg["random_steps"] == tc.preset("demo").random_steps
     assert not any(tmp_path.glob("[abc]"))     # --print-config creates nothing
+
+
+def test_print_config_of_a_preset_and_the_hot_start_defaults(tmp_path, capsys):
+    cfg = _printed_config(["--preset", "smoke", "--out", str(tmp_path / "a")], capsys)
+    assert cfg == json.loads(json.dumps(tc.preset("smoke").to_dict()))   # tuples as lists
+    init = tmp_path / "policy.npz"
+    init.write_bytes(b"x")
+    cfg = _printed_config(["--preset", "smoke", "--out", str(tmp_path / "b"), "--init", str(init),
+                           "--init-alpha", "0.5"], capsys)
+    assert cfg["init_alpha"] == 0.5                             # a flag wins over the default
+    assert cfg["actor_delay"] == tc.HOT_START["actor_delay"]    # the hot start's default
+    text = cli.build_parser()._subparsers._group_actions[0].choices["pretrain"].format_help()
+    assert "--preset" in text
+
+
+@pytest.mark.slow
+def test_pretrain_preset_takes_that_presets_model(tmp_path, capsys):
+    from test_demos import tiny_demos_dir
+    out = tmp_path / "pre"
+    assert cli.main(["pretrain", "--demos", tiny_demos_dir(), "--preset", "smoke", "--epochs", "1",
+                     "--out", str(out)]) == 0
+    meta = json.loads(__import__("numpy").load(out / "policy.npz")["__meta__"].tobytes())
+    assert meta["model"]["dim"] == tc.preset("smoke").model.dim

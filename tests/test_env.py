@@ -228,3 +228,17 @@ def test_mjx_raycaster_env_matches_analytic_on_boxes():
         images.append(np.asarray(jax.jit(env.reset_to)(jax.random.key(0), pose, goal).obs["image"]).astype(int))
     diff = np.abs(images[0] - images[1])
     assert diff.max() <= 2 and (diff == 0).mean() > 0.98
+
+
+def test_reset_to_checks_concrete_poses_and_goals():
+    env = make_env("lab", image_width=8, image_height=6)
+    key = jax.random.key(0)
+    with pytest.raises(GTRLError, match="inside an obstacle"):
+        env.reset_to(key, jnp.array([0.0, 0.0, 0.0]), jnp.array([3.0, 2.0]))   # the island
+    with pytest.raises(GTRLError, match="lies outside world"):
+        env.reset_to(key, jnp.array([-5.5, -2.5, 0.0]), jnp.array([100.0, 2.0]))
+    with pytest.raises(GTRLError, match="not finite"):
+        env.check_episode([np.nan, 0.0, 0.0], [3.0, 2.0])
+    env.check_episode([-5.5, -2.5, 0.0], [3.0, 2.0])          # free start, free goal
+    # under jit nothing can be checked: no error (the caller checks on the host first)
+    jax.eval_shape(lambda p, g: env.reset_to(key, p, g).obs, jnp.zeros(3), jnp.array([100.0, 2.0]))

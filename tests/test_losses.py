@@ -163,3 +163,84 @@ def test_sac_update_moves_targets_by_tau_and_is_deterministic(layout):
                                rtol=1e-3)
     if layout == "shared":
         assert "critic_encoder" not in new.target_params
+
+
+class CountingNets(TinyNets):
+    """TinyNets that count encoder passes at trace time."""
+    passes = 0
+
+    @classmethod
+    def encode(cls, params, obs):
+        cls.passes += 1
+        return TinyNets.encode(params, obs)
+
+
+def _batch(key):
+    k = jax.random.split(key, 4)
+    obs = {"image": jnp.zeros((4, 1, 1, 1), jnp.uint8), "goal": jax.random.normal(k[0], (4, 2))}
+    nxt = {"image": jnp.zeros((4, 1, 1, 1), jnp.uint8), "goal": jax.random.normal(k[1], (4, 2))}
+    return Batch(obs=obs, action=jax.random.uniform(k[2], (4, 2), minval=-1, maxval=1),
+                 reward=jax.random.normal(k[3], (4,)), next_obs=nxt,
+                 terminal=jnp.array([0.0, 1.0, 0.0, 0.0]))
+
+
+@pytest.mark.parametrize("two_passes, expected", [(False, 4), (True, 2)])
+def test_two_encoder_passes_per_update(two_passes, expected):
+    """Shared layout: the reference update encodes 4 times (s' online for the next action, s'
+    target, s for Q, s again for the actor); two_passes encodes s' once (target) and s once."""
+    h = sac.SACHyper(two_passes=two_passes)
+    state = sac.init_state(tiny_params(jax.random.PRNGKey(0)), h)
+    CountingNets.passes = 0
+    new, metrics = jax.jit(lambda st: sac.update(st, _batch(jax.random.PRNGKey(1)),
+                                                 jax.random.PRNGKey(2), CountingNets, h))(state)
+    assert CountingNets.passes == expected
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    if two_passes:   # the next action comes from the target latent: with target == online at
+        ref_state = sac.init_state(tiny_params(jax.random.PRNGKey(0)), sac.SACHyper())
+        ref, _ = sac.update(ref_state, _batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2),
+                            TinyNets, sac.SACHyper())
+        # init (the target copies the online critic) the critic step is the same computation
+        np.testing.assert_allclose(new.params["critic"]["v1"], ref.params["critic"]["v1"], rtol=1e-5)
+
+
+def test_behaviour_term_of_the_actor_loss_hand_value():
+    """bc_weight w adds w * mean|min Q| * mean ||tanh(mu) - a||^2 (TD3+BC), computed here by hand."""
+    params = tiny_params(jax.random.PRNGKey(5))
+    batch = _batch(jax.random.PRNGKey(6))
+    key = jax.random.PRNGKey(7)
+    plain, _ = losses.actor_loss({"actor": params["actor"]}, params, 0.3,
+                                 batch.obs, key, TinyNets, "shared")
+    with_bc, _ = losses.actor_loss({"actor": params["actor"]}, params, 0.3, batch.obs, key,
+                                   TinyNets, "shared", None, 0.4, batch.action)
+    latent = TinyNets.encode(params, batch.obs)
+    mean, log_std = TinyNets.actor(params, latent)
+    action, _ = distributions.sample(key, mean, log_std)
+    q1, q2 = TinyNets.critic(params, batch.obs, action, latent)
+    want = 0.4 * np.mean(np.abs(np.minimum(q1, q2))) * np.mean(
+        np.sum((np.tanh(np.asarray(mean)) - np.asarray(batch.action)) ** 2, axis=-1))
+    np.testing.assert_allclose(float(with_bc - plain), want, rtol=1e-5)
+    # the weight fades: after actor_delay + bc_decay updates the update equals plain SAC
+    h = sac.SACHyper(bc_weight=0.4, bc_decay=10)
+    state = sac.init_state(params, h).replace(updates=jnp.int32(10))
+    a, _ = sac.update(state, batch, key, TinyNets, h)
+    b, _ = sac.update(sac.init_state(params, sac.SACHyper()).replace(updates=jnp.int32(10)),
+                      batch, key, TinyNets, sac.SACHyper())
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6), a.params, b.params)
+
+
+def test_actor_delay_trains_only_the_critic_heads_in_the_shared_layout():
+    """Hot-start warm-up: for actor_delay updates the actor, α and (shared layout) the encoder
+    keep their values while the Q heads learn; afterwards everything moves."""
+    h = sac.SACHyper(actor_delay=2)
+    state = sac.init_state(tiny_params(jax.random.PRNGKey(8)), h)
+    batch = _batch(jax.random.PRNGKey(9))
+    step = jax.jit(lambda st, k: sac.update(st, batch, k, TinyNets, h))
+    s1, _ = step(state, jax.random.PRNGKey(1))
+    for part in ("actor", "encoder"):
+        jax.tree.map(np.testing.assert_array_equal, s1.params[part], state.params[part])
+    assert float(s1.log_alpha) == float(state.log_alpha)
+    assert not np.allclose(s1.params["critic"]["v1"], state.params["critic"]["v1"])
+    s2, _ = step(s1, jax.random.PRNGKey(2))
+    s3, _ = step(s2, jax.random.PRNGKey(3))                 # updates 0, 1 frozen; 2 moves
+    assert not np.allclose(s3.params["actor"]["wm"], state.params["actor"]["wm"])
+    assert not np.allclose(s3.params["encoder"]["w"], state.params["encoder"]["w"])

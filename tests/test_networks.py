@@ -193,3 +193,28 @@ def test_gtrl_info_json_and_table(capsys):
     assert gtrl(["info", "--heads", "0"]) == 2
     assert gtrl(["info", "--grid", "7", "8"]) == 2
     assert "not divisible" in capsys.readouterr().err
+
+
+def test_bfloat16_compute_keeps_float32_params_and_tracks_float32():
+    """--model.dtype bfloat16: bf16 matmuls and MLP activation, float32 parameters and outputs;
+    the actions follow the float32 model to bf16 precision, and an export runs in float32."""
+    import math
+    import numpy as np
+
+    from gtrl_jax.export import JaxPolicy
+    f32 = spec(**TINY)
+    bf16 = spec(**{**TINY, "dtype": "bfloat16"})
+    nets32 = make_networks(f32.model, f32.image_shape)
+    nets16 = make_networks(bf16.model, bf16.image_shape)
+    params = nets32.init(jax.random.PRNGKey(3))
+    shapes16 = jax.eval_shape(nets16.init, jax.random.PRNGKey(3))
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), shapes16) == \
+        jax.tree.map(lambda a: (a.shape, a.dtype), params)           # same float32 tree
+    obs = random_obs(f32, 8, 3)
+    a32 = np.asarray(nets32.deterministic_action(params, obs))
+    a16 = np.asarray(nets16.deterministic_action(params, obs))
+    assert a16.dtype == np.float32 and np.max(np.abs(a16 - a32)) < 3e-2
+    assert np.max(np.abs(a16 - a32)) > 0          # it really computed in bf16
+    twin = JaxPolicy(params, f32.model, f32.image_shape, v_max=1.0, omega_max=math.pi / 2)
+    np.testing.assert_allclose(twin.act_normalized(np.asarray(obs["image"][0]),
+                                                   np.asarray(obs["goal"][0])), a32[0], atol=1e-6)

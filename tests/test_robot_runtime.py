@@ -55,7 +55,8 @@ def test_frame_stacker_order_and_reset():
 
 
 class _FakePolicy:
-    meta = {"image_height": 2, "image_width": 2, "channels": 3, "frames": 2, "goal_lambda": 15.0}
+    meta = {"image_height": 2, "image_width": 2, "channels": 3, "frames": 2, "goal_lambda": 15.0,
+            "control_period_s": 0.1}
 
     def __init__(self):
         self.calls = []
@@ -86,3 +87,66 @@ def test_robot_loop_sends_zero_on_stale_and_errors():
     assert sent == [(0.5, 0.1), (0.0, 0.0), (0.0, 0.0), (0.5, 0.1), (0.0, 0.0)]  # last: stop on exit
     assert isinstance(errors[0], TimeoutError) and isinstance(errors[1], RuntimeError)
     np.testing.assert_allclose(policy.calls[0][1], [1 / 15, 0.0], atol=1e-7)
+
+
+def test_robot_loop_runs_at_the_policys_training_rate():
+    policy = _FakePolicy()
+    loop = RobotLoop(policy, None, None, None, goal_xy=(1.0, 0.0))
+    assert loop.period == 0.1                                   # the metadata's control period
+    with pytest.raises(ValueError, match="does not match the policy's training rate"):
+        RobotLoop(policy, None, None, None, goal_xy=(1.0, 0.0), rate_hz=5.0)
+    assert RobotLoop(policy, None, None, None, goal_xy=(1.0, 0.0), rate_hz=5.0,
+                     override_rate=True).period == 0.2
+    old = type("Old", (), {"meta": {k: v for k, v in policy.meta.items() if k != "control_period_s"}})()
+    with pytest.raises(ValueError, match="pass rate_hz"):
+        RobotLoop(old, None, None, None, goal_xy=(1.0, 0.0))
+    with pytest.raises(ValueError, match="exactly one"):
+        RobotLoop(policy, None, None, None)
+
+
+class _Heading:
+    """A stand-in policy with an export's metadata: full speed towards the goal's bearing."""
+
+    def __init__(self, meta):
+        self.meta = meta
+
+    def act(self, stack, goal):
+        return 0.8, float(np.clip(3.0 * goal[1] * math.pi, -1.5, 1.5))
+
+
+@pytest.mark.slow
+def test_goal_queue_against_the_simulator():
+    """A fake robot driven by env steps: RobotLoop stops at each goal, pauses, goes on, and
+    reports each leg; the commands it sends are what the env executes."""
+    import jax
+
+    from envs import make_env
+    from gtrl_jax import policy_file
+
+    env = make_env("open_room", image_width=16, image_height=12, image_noise_std=0.0)
+    meta = policy_file.policy_meta({"encoder": "got"}, env.config)
+    state = env.reset_to(jax.random.key(0), np.array([-2.0, -2.0, 0.0]), np.array([2.0, -2.0]))
+    step = jax.jit(env.step)
+    t = [0.0]
+    sent = []
+
+    def send(v, omega):            # the robot: one env step per command, dt of sim time
+        nonlocal state
+        sent.append((v, omega))
+        a0 = 2.0 * v / env.config.v_max - 1.0
+        state = step(state, np.array([a0, omega / env.config.omega_max], np.float32))
+
+    frame = lambda: (np.asarray(state.obs["image"][..., -3:]), t[0])     # noqa: E731
+    pose = lambda: (tuple(np.asarray(state.info["pose"]).tolist()), t[0])  # noqa: E731
+    goals = [(-0.5, -2.0), (0.5, -0.5)]
+    loop = RobotLoop(_Heading(meta), frame, pose, send, goals=goals, pause_s=0.4,
+                     clock=lambda: t[0], sleep=lambda s: t.__setitem__(0, t[0] + s))
+    assert loop.period == env.config.dt
+    loop.run(max_ticks=200)
+    assert loop.done and [leg["goal"] for leg in loop.legs] == [list(g) for g in goals]
+    for leg, start in zip(loop.legs, [(-2.0, -2.0), goals[0]]):
+        assert leg["distance_m"] >= np.hypot(*np.subtract(leg["goal"], start)) - 2 * loop.goal_radius
+        assert leg["time_s"] > 0
+    final = np.asarray(state.info["pose"][:2])
+    assert np.hypot(*(final - goals[-1])) <= loop.goal_radius + env.config.v_max * env.config.dt
+    assert sent[-1] == (0.0, 0.0) and (0.0, 0.0) in sent[:-1]   # stopped at goal 1, paused

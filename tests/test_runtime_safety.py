@@ -68,7 +68,7 @@ def test_act_raises_instead_of_returning_nan_and_the_loop_stops(export):
 class _BadPolicy:
     """A policy object (not ours) that returns whatever it is told."""
     meta = {"image_height": 4, "image_width": 4, "channels": 3, "frames": 2, "goal_lambda": 15.0,
-            "v_max": 1.0, "omega_max": math.pi / 2}
+            "v_max": 1.0, "omega_max": math.pi / 2, "control_period_s": 0.2}
 
     def __init__(self, command):
         self.command = command

@@ -12,6 +12,11 @@ which mjx.Data has), keyed by leaf index, with the leaves' key paths, shapes and
 empty leaves. An agent's params are saved once more as item `params` so that evaluation can
 load them without the replay.
 
+Silent corruption is caught: after a save, the SHA-256 of every file of the checkpoint goes
+into RUN/checkpoints/<chunk>/gtrl-checksums.json, and a restore first re-hashes the files it
+reads (the item's and the metadata's): a changed byte gives the same clear "corrupt" error as a
+truncated file, naming the next older checkpoint to fall back to.
+
 Every failure to load (missing, corrupt, written by a different config or code) raises one
 GTRLError that says what to do.
 """
@@ -25,8 +30,107 @@ import numpy as np
 
 from gtrl_common.errors import GTRLError
 
+CHECKSUMS = "gtrl-checksums.json"
+
+
 class NoCheckpoint(GTRLError):
     """A run folder without a finished checkpoint (the run stopped before its first save)."""
+
+
+def finished_checkpoints(run_dir) -> list[int]:
+    """Chunk numbers of the finished checkpoints of a run folder, oldest first, without opening
+    orbax (its unfinished saves are temporary folders whose names are not plain numbers)."""
+    folder = pathlib.Path(run_dir) / "checkpoints"
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def _require_space(directory: pathlib.Path, nbytes: int) -> None:
+    """OSError(ENOSPC) unless the disk holding `directory` has room for ~nbytes more."""
+    import errno
+    import shutil
+    folder = directory
+    while not folder.exists():
+        folder = folder.parent
+    free = shutil.disk_usage(folder).free
+    need = int(nbytes * 1.05) + (4 << 20)      # arrays + orbax/tensorstore bookkeeping
+    if free < need:
+        raise OSError(errno.ENOSPC, f"no space left for a checkpoint of {need / 1e6:.0f} MB on "
+                                    f"{folder} ({free / 1e6:.0f} MB free): free some space, then "
+                                    f"resume from the newest checkpoint, which is intact")
+
+
+class _quiet_worker_errors:
+    """Capture what orbax's worker threads print to stderr (tracebacks, absl ERROR lines) while
+    a save runs: the failure is reported once, by `_save_error`."""
+
+    def __enter__(self):
+        import contextlib
+        import io
+        self._buffer = io.StringIO()
+        self._redirect = contextlib.redirect_stderr(self._buffer)
+        self._redirect.__enter__()
+        return self._buffer
+
+    def __exit__(self, *exc):
+        self._redirect.__exit__(*exc)
+
+
+def _remove_partial(directory: pathlib.Path, chunk: int) -> None:
+    import shutil
+    for path in directory.glob(f"{chunk}.orbax-checkpoint-tmp*"):
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def _save_error(where: pathlib.Path, error: Exception, noise: str) -> OSError:
+    """One OSError for a failed save: the errno when the storage layer reported one."""
+    import errno
+    import re
+    text = f"{error} {noise}"
+    code = re.search(r"os_error_code='(\d+)'|\[Errno (\d+)\]", text)
+    number = int(next(g for g in code.groups() if g)) if code else errno.EIO
+    reason = os.strerror(number) if code else f"{type(error).__name__}: {str(error)[:200]}"
+    return OSError(number, f"saving checkpoint {where} failed ({reason}); nothing of it was kept "
+                           f"and the previous checkpoint is intact")
+
+
+def _digest(path: pathlib.Path) -> str:
+    import hashlib
+    with path.open("rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def write_checksums(step_dir: pathlib.Path) -> None:
+    """SHA-256 of every file below a finished checkpoint folder, into CHECKSUMS (atomic)."""
+    import json
+
+    from gtrl_jax.policy_file import write_atomic
+    sums = {str(p.relative_to(step_dir)): _digest(p) for p in sorted(step_dir.rglob("*"))
+            if p.is_file() and p.name != CHECKSUMS}
+    write_atomic(step_dir / CHECKSUMS, lambda f: f.write(json.dumps(sums, indent=0).encode()))
+
+
+def verify_checksums(step_dir: pathlib.Path, items: tuple[str, ...]) -> str | None:
+    """None if every recorded file below `items` (sub-folders of the checkpoint) still has its
+    checksum, else what differs. Checkpoints written before checksums existed pass."""
+    import json
+    path = step_dir / CHECKSUMS
+    if not path.is_file():
+        return None
+    try:
+        sums = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        return f"unreadable {CHECKSUMS} ({e})"
+    for name, digest in sums.items():
+        if name.split("/")[0] not in items:
+            continue
+        file = step_dir / name
+        if not file.is_file():
+            return f"{name} is missing"
+        if _digest(file) != digest:
+            return f"{name} changed since it was saved (checksum mismatch)"
+    return None
 
 
 # Config fields that may differ between a checkpoint and the run that resumes it.
@@ -59,9 +163,18 @@ class Checkpoints:
     def __init__(self, run_dir: str | os.PathLike, keep: int = 3, read_only: bool = False):
         self.directory = pathlib.Path(run_dir) / "checkpoints"
         if read_only and not self.directory.is_dir():
-            raise GTRLError(f"{run_dir} has no checkpoints/ folder: pass a run folder written "
-                            f"by `gtrl train --out`")
+            if (pathlib.Path(run_dir) / "config.json").is_file():
+                raise NoCheckpoint(f"{run_dir} has no finished checkpoint: its run stopped "
+                                   f"before the first one was saved")
+            raise GTRLError(f"{run_dir} has no checkpoints/ folder: is it a run folder written "
+                            f"by `gtrl train`?")
         self._mngr = _manager(self.directory, None if read_only else keep, read_only)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
     def steps(self) -> list[int]:
         """Chunk numbers of the finished checkpoints, oldest first."""
@@ -72,15 +185,37 @@ class Checkpoints:
         return steps[-1] if steps else None
 
     def save(self, chunk: int, state, meta: dict, params=None) -> None:
-        """Save `state` (any pytree of arrays) as checkpoint `chunk`, plus `params` if given."""
+        """Save `state` (any pytree of arrays) as checkpoint `chunk`, plus `params` if given.
+
+        A disk too small for it is found before orbax writes anything (OSError ENOSPC, one
+        line); any other failure of the save leaves no partial folder and raises one OSError,
+        with orbax's worker-thread tracebacks kept off the terminal."""
         import orbax.checkpoint as ocp
+        nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves((state, params)))
+        _require_space(self.directory, nbytes)
         meta = {**meta, "leaves": leaf_table(state)}
         items = {"state": ocp.args.StandardSave(_flat_nonempty(state)),
                  "meta": ocp.args.JsonSave(meta)}
         if params is not None:
             items["params"] = ocp.args.StandardSave(params)
-        self._mngr.save(chunk, args=ocp.args.Composite(**items), force=True)
-        self._mngr.wait_until_finished()
+        with _quiet_worker_errors() as noise:
+            try:
+                self._mngr.save(chunk, args=ocp.args.Composite(**items), force=True)
+                self._mngr.wait_until_finished()
+            except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
+                _remove_partial(self.directory, chunk)
+                raise _save_error(self.directory / str(chunk), e, noise.getvalue()) from None
+        write_checksums(self.directory / str(chunk))
+
+    def _verify(self, chunk: int, items: tuple[str, ...]) -> None:
+        problem = verify_checksums(self.directory / str(chunk), items + ("meta",))
+        if problem:
+            older = [s for s in self.steps() if s < chunk]
+            fallback = (f"delete that folder to resume from checkpoint {older[-1]}, the next "
+                        f"older one" if older else "no older checkpoint is left: start a new "
+                        "run folder")
+            raise GTRLError(f"checkpoint {self.directory / str(chunk)} is corrupt: {problem}; "
+                            f"{fallback}")
 
     def read_meta(self, chunk: int | None = None) -> dict:
         """The JSON metadata of a checkpoint (default: the newest)."""
@@ -99,6 +234,7 @@ class Checkpoints:
         shardings (jax.ShapeDtypeStruct leaves, e.g. from jax.eval_shape)."""
         import orbax.checkpoint as ocp
         chunk = self._pick(chunk)
+        self._verify(chunk, ("state",))
         meta = self.read_meta(chunk)
         where = self.directory / str(chunk)
         want = leaf_table(abstract_state)
@@ -139,6 +275,7 @@ class Checkpoints:
         """The `params` item (numpy arrays, leading seed axis) and meta of a checkpoint."""
         import orbax.checkpoint as ocp
         chunk = self._pick(chunk)
+        self._verify(chunk, ("params",))
         meta = self.read_meta(chunk)
         try:
             params = self._mngr.restore(chunk, args=ocp.args.Composite(
@@ -151,8 +288,8 @@ class Checkpoints:
     def _pick(self, chunk):
         steps = self.steps()
         if not steps:
-            raise NoCheckpoint(f"no finished checkpoint in {self.directory}: the run stopped "
-                               f"before its first checkpoint was saved")
+            raise NoCheckpoint(f"{self.directory.parent} has no finished checkpoint: its run "
+                               f"stopped before the first one was saved")
         if chunk is None:
             return steps[-1]
         if chunk not in steps:

@@ -2,7 +2,8 @@
 
 Each command module defines `NAME`, `HELP`, `add_arguments(parser)` and `run(args)`, and
 imports jax/mujoco only inside `run` so that `gtrl --help` is instant. Bad input raises
-`GTRLError`, which becomes one `error:` line and exit status 2 — never a traceback.
+`GTRLError`, which becomes one `error:` line and exit status 2 — never a traceback; an I/O
+failure (disk full, permissions) is one line and exit status 1.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import sys
 
 import train.commands
 from gtrl_common.errors import GTRLError
+from gtrl_jax.policy_file import PolicyFileError
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -39,17 +41,25 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP,
                            formatter_class=_HelpFormatter)
         module.add_arguments(p)
-        p.set_defaults(func=module.run)
+        p.set_defaults(func=module.run, parser=p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args, unknown = build_parser().parse_known_args(argv)
+    if unknown:                     # the subcommand's own usage, not the top-level one
+        args.parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
+        if getattr(args, "func", None) is not None and args.command != "info":
+            from train import compile_cache
+            compile_cache.enable()
         result = args.func(args)
-    except GTRLError as e:
+    except (GTRLError, PolicyFileError) as e:
         print(f"gtrl {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:            # disk full, permissions, ...: an I/O failure, exit 1
+        print(f"gtrl {args.command}: error: I/O failure: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"gtrl {args.command}: interrupted", file=sys.stderr)
         return 130

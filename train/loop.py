@@ -92,7 +92,9 @@ class Program:
         return sac.SACHyper(actor_lr=c.actor_lr, critic_lr=c.critic_lr, alpha_lr=c.alpha_lr,
                             gamma=c.gamma, tau=c.tau, init_alpha=c.init_alpha,
                             target_entropy=c.resolved_target_entropy,
-                            target_every=c.target_every, layout=c.model.critic_layout)
+                            target_every=c.target_every, layout=c.model.critic_layout,
+                            actor_delay=c.actor_delay, two_passes=c.two_encoder_passes,
+                            bc_weight=c.bc_weight, bc_decay=c.bc_decay)
 
     # ---- one agent ---------------------------------------------------------------------
     def _init_one(self, key, init_params=None, use_init=False) -> TrainState:

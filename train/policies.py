@@ -47,9 +47,10 @@ def load_pretrained(path, model_cfg, camera, template: dict) -> dict:
     path = os.fspath(path)
     meta, arrays = _read(path)
     saved = policy_file.model_fields(meta)
-    diffs = [f"{k}: file {saved.get(k)!r} vs run {v!r}"
+    defaults = dataclasses.asdict(type(model_cfg)())   # fields newer than the file: defaults
+    diffs = [f"{k}: file {saved.get(k, defaults[k])!r} vs run {v!r}"
              for k, v in dataclasses.asdict(model_cfg).items()
-             if k not in CRITIC_ONLY_FIELDS and _norm(saved.get(k)) != _norm(v)]
+             if k not in CRITIC_ONLY_FIELDS and _norm(saved.get(k, defaults[k])) != _norm(v)]
     diffs += [f"env.{k}: file {meta.get(k)!r} vs run {getattr(camera, k)!r}"
               for k in policy_file.IMAGE_FIELDS if meta.get(k) != getattr(camera, k)]
     if diffs:

@@ -51,6 +51,9 @@ class PretrainConfig:
     """Fraction of episodes held out for validation."""
     seed: int = 0
     """Seed of the split, the shuffling and the initial parameters."""
+    fit_log_std: bool = True
+    """Set the actor's log-std head to the best model's per-dimension validation RMSE (a
+    constant spread), so a hot-started SAC acts like the imitation policy, not at random."""
 
     def __post_init__(self):
         for name in ("epochs", "patience", "batch_size"):
@@ -171,12 +174,15 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     val_masks = jnp.asarray(val_mask.reshape(n_val_batches, bs))
 
     @jax.jit
-    def val_rmse(p):
+    def val_mse_per_dim(p):
         def one(total, xs):
             idx, m = xs
-            return total + jnp.sum(sq_err(p, idx).mean(-1) * m), None
-        total, _ = jax.lax.scan(one, jnp.float32(0.0), (val_batches, val_masks))
-        return jnp.sqrt(total / len(val_idx))
+            return total + jnp.sum(sq_err(p, idx) * m[:, None], axis=0), None
+        total, _ = jax.lax.scan(one, jnp.zeros(action.shape[1]), (val_batches, val_masks))
+        return total / len(val_idx)
+
+    def val_rmse(p):
+        return jnp.sqrt(jnp.mean(val_mse_per_dim(p)))
 
     n_batches = len(train_idx) // bs
     train_idx = jnp.asarray(train_idx, jnp.int32)
@@ -202,6 +208,9 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
             log(f"  epoch {epoch}: train {float(train_loss):.4f}, val {val:.4f} (best {best:.4f} @ {best_epoch})")
         if since >= cfg.patience:
             break
+    if cfg.fit_log_std and "actor" in best_params:
+        best_params = fit_log_std(best_params, np.asarray(val_mse_per_dim(best_params)),
+                                  model_cfg)
     out.mkdir(parents=True, exist_ok=True)
     _write_curve(out, rows)
     if kind == "cil":
@@ -222,6 +231,20 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     tmp.write_text(json.dumps(summary, indent=1))
     os.replace(tmp, out / "summary.json")
     return summary
+
+
+def fit_log_std(params: dict, mse_per_dim: np.ndarray, model_cfg: ModelConfig) -> dict:
+    """params with the actor's log-std head set to log(per-dimension RMSE): a constant spread
+    (kernel 0) that matches how far the imitation policy's actions fall from the expert's on
+    held-out episodes (the RMSE in action space bounds the pre-tanh σ from below, since
+    tanh' <= 1). The reference code leaves this head untrained, so SAC's first actions from a
+    pre-trained actor are nearly uniform noise (σ ~ 1): the GTRL hot start is lost."""
+    log_std = np.clip(0.5 * np.log(np.maximum(mse_per_dim, 1e-8)), model_cfg.log_std_min,
+                      model_cfg.log_std_max).astype(np.float32)
+    head = params["actor"]["log_std"]
+    actor = {**params["actor"], "log_std": {"kernel": np.zeros_like(head["kernel"]),
+                                            "bias": log_std.reshape(head["bias"].shape)}}
+    return {**params, "actor": actor}
 
 
 def _write_curve(out: pathlib.Path, rows: list[dict]) -> None:

@@ -34,16 +34,20 @@ class TrainingDiverged(GTRLError):
     """A loss became NaN/inf: training stops; the last checkpoint is the last good state."""
 
 
-def check_finite(chunk: int, metrics: dict) -> None:
-    """Raise TrainingDiverged if any seed's loss of this chunk is NaN or inf."""
+def check_finite(chunk: int, metrics: dict, hint: str = "") -> None:
+    """Raise TrainingDiverged if any seed's loss of this chunk is NaN or inf; `hint` names a
+    likelier cause than the learning rates (pre-trained weights, say)."""
     for key in LOSS_KEYS:
         values = np.asarray(metrics[key], dtype=np.float64)
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
+            cause = (f"Check them first ({hint}); then lower the learning rates or check the "
+                     f"reward scale" if hint else
+                     "Lower the learning rates or check the reward scale, then resume")
             raise TrainingDiverged(
                 f"{key} became {values[bad[0]]} in chunk {chunk} (seed(s) {bad.tolist()}); "
                 f"stopped without saving this chunk, the newest checkpoint is the last good "
-                f"state. Lower the learning rates or check the reward scale, then resume")
+                f"state. {cause}")
 
 
 def per_seed_rows(chunk: int, metrics: dict) -> list[dict]:
@@ -115,8 +119,9 @@ class RunLogger:
 
     def __init__(self, run_dir, total_steps: int, num_seeds: int, start_chunk: int = 0,
                  start_steps: int = 0, progress: bool = True, tensorboard: bool = True,
-                 enabled: bool = True):
+                 enabled: bool = True, diverged_hint: str = ""):
         self.dir = pathlib.Path(run_dir)
+        self.diverged_hint = diverged_hint
         self.enabled = enabled
         self.csv = self.dir / "metrics.csv"
         self.seed_csv = self.dir / "metrics_per_seed.csv"
@@ -140,7 +145,7 @@ class RunLogger:
     def log_chunk(self, chunk: int, metrics: dict, steps_this_chunk: int,
                   updates_this_chunk: int, seconds: float) -> dict:
         """Check, write and display one chunk; `metrics` maps names to (seeds,) arrays."""
-        check_finite(chunk, metrics)
+        check_finite(chunk, metrics, self.diverged_hint)
         rows = per_seed_rows(chunk, metrics)
         if not self.enabled:
             return summary_row(rows, 0.0, 0.0, 0.0)

@@ -68,6 +68,14 @@ class TrainConfig:
     """Initial entropy temperature alpha."""
     target_entropy: typing.Optional[float] = None
     """Entropy target of the temperature loss; None = -action_dim (-2)."""
+    actor_delay: int = 0
+    """SAC updates at the start that train only the critic (actor and alpha stay): a critic warm-up before a pre-trained actor follows it."""
+    bc_weight: float = 0.0
+    """Behaviour term of the actor loss, w * mean|Q| * ||tanh(mu) - a_replay||^2 (TD3+BC's, w = 1/2.5): keeps a hot-started actor near its data; 0 = plain SAC."""
+    bc_decay: int = 1
+    """SAC updates over which bc_weight fades linearly to 0 once the actor moves (after actor_delay)."""
+    two_encoder_passes: bool = False
+    """Shared critic layout: 2 encoder forward passes per SAC update instead of 4 (next action from the target encoder's latent; the actor loss reuses the critic's latent of s)."""
     checkpoint_every: int = 10
     """Chunks between checkpoints (the last chunk is always saved); 0 = only at the end."""
     keep_checkpoints: int = 3
@@ -83,11 +91,11 @@ class TrainConfig:
 
     def __post_init__(self):
         for name in ("seeds", "num_envs", "total_steps", "chunk_steps", "buffer_size",
-                     "batch_size", "target_every", "keep_checkpoints"):
+                     "batch_size", "target_every", "keep_checkpoints", "bc_decay"):
             value = getattr(self, name)
             check(_is_int(value) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         for name in ("updates_per_step", "learning_starts", "random_steps", "checkpoint_every",
-                     "seed"):
+                     "seed", "actor_delay"):
             value = getattr(self, name)
             check(_is_int(value) and value >= 0, f"{name} must be an integer >= 0, got {value!r}")
         check(self.chunk_steps % self.num_envs == 0,
@@ -96,6 +104,8 @@ class TrainConfig:
         check(self.buffer_size // self.num_envs >= self.env.frames + 2,
               f"buffer_size {self.buffer_size} is too small for {self.num_envs} envs "
               f"(each env's replay stream needs >= frames + 2 = {self.env.frames + 2} slots)")
+        check(isinstance(self.bc_weight, (int, float)) and math.isfinite(self.bc_weight)
+              and self.bc_weight >= 0, f"bc_weight must be a finite number >= 0, got {self.bc_weight!r}")
         for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
             value = getattr(self, name)
             check(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
@@ -127,6 +137,21 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclass_flags.to_dict(self)
+
+
+# What `gtrl train --init` changes, unless a flag sets the field: the hot start from a
+# pre-trained actor (measured in bench/hot_start.py, bench/RESULTS.md). Uniform-random warm-up
+# actions would throw the pre-training away; the Q heads learn the pre-trained policy's values
+# on its frozen features for a few hundred updates before the actor (and the shared encoder)
+# move; the entropy bonus starts small; a behaviour term keeps the actor near its data while it
+# starts to follow the critic, fading out over 500 updates.
+HOT_START = {"random_steps": 0, "actor_delay": 500, "init_alpha": 0.05, "bc_weight": 0.4,
+             "bc_decay": 500}
+
+
+def hot_start(cfg: "TrainConfig", explicit: dict) -> "TrainConfig":
+    """cfg with HOT_START applied to the fields that `explicit` (the user's overrides) leaves."""
+    return dataclass_flags.replace(cfg, **{k: v for k, v in HOT_START.items() if k not in explicit})
 
 
 def _tupled(cls, values: dict) -> dict:

@@ -4,8 +4,10 @@
     gtrl train --preset paper --out runs/gtrl --init pretrain/policy.npz     # = GTRL
     gtrl pretrain --demos demos/ --model cil --out cil/ --eval-seeds 20 --eval-episodes 50
 
-The image geometry comes from the dataset; other --model.* flags must match the later
-`gtrl train` run (its --init check compares them). --eval-episodes > 0 also runs the paper's
+The image geometry comes from the dataset; the model (--preset NAME's, then --model.* flags)
+must match the later `gtrl train` run (its --init check compares them):
+
+    gtrl pretrain --demos demos/ --model got --preset demo --out pre/   # for `gtrl train --preset demo` --eval-episodes > 0 also runs the paper's
 evaluation protocol on the pre-trained policy by itself (the BC policy's own success rate;
 the only evaluation the MultiModal-CIL baseline gets).
 """
@@ -29,11 +31,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=0,
                         help="episodes per evaluation seed of the pre-trained policy (0 = skip)")
     parser.add_argument("--world", default=None, help="evaluation world (default: the dataset's)")
+    parser.add_argument("--preset", default=None,
+                        help="take the model of this training preset (smoke, demo, paper, fast), "
+                             "so that `gtrl train --preset NAME --init` fits it; --model.* flags "
+                             "layer over it (default: the paper's model)")
     dataclass_flags.add_arguments(parser, PretrainConfig)
     dataclass_flags.add_arguments(parser, ModelConfig, prefix="model.")
 
 
 def run(args) -> int:
+    import dataclasses
     import pathlib
 
     from eval import protocol
@@ -46,7 +53,13 @@ def run(args) -> int:
         raise GTRLError("--eval-episodes must be >= 0 and --eval-seeds >= 1")
     demos = demos_io.load(args.demos)
     cfg = pt.PretrainConfig(**dataclass_flags.overrides(args, pt.PretrainConfig))
-    model_cfg = pt.model_for_demos(demos, args.model, dataclass_flags.overrides(args, ModelConfig, prefix="model."))
+    model_kw = dataclass_flags.overrides(args, ModelConfig, prefix="model.")
+    if args.preset is not None:
+        from train import train_config as tc
+        base = dataclasses.asdict(tc.preset(args.preset).model)
+        base.pop("encoder")
+        model_kw = {**base, **model_kw}
+    model_cfg = pt.model_for_demos(demos, args.model, model_kw)
     summary = pt.pretrain(demos, model_cfg, cfg, args.out, kind=args.model)
     print(f"gtrl pretrain: {args.out}: best val RMSE {summary['best_val_rmse']:.4f} at epoch "
           f"{summary['best_epoch']} (untrained {summary['untrained_val_rmse']:.4f}); "

@@ -65,23 +65,37 @@ def resolve(args):
         if args.init:
             raise GTRLError("--init only applies to a new run; --resume continues from the "
                             "run's checkpoint")
+        if run_lib.restartable(out):
+            raise GTRLError(f"--resume: nothing to resume in {out}: its run stopped before its "
+                            f"first checkpoint; run the same command without --resume to start "
+                            f"it afresh in that folder")
         try:
             return run_lib.resumed_config(out, args.preset, train_kw, env_kw, model_kw), True
         except GTRLError as e:
             raise GTRLError(f"--resume: {e}") from None
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise GTRLError(f"--out {out} already exists and is not empty; pass --resume to "
+    if run_lib.restartable(out):
+        print(f"gtrl train: {out} holds a run that stopped before its first checkpoint; "
+              f"starting afresh in it", file=sys.stderr)
+    elif out.exists() and (not out.is_dir() or any(out.iterdir())):
+        from train.checkpoint import finished_checkpoints
+        logged = run_lib.logged_chunks(out) if out.is_dir() else 0
+        hint = (f" (it logged {logged} chunk(s) but holds no checkpoint to resume: delete it "
+                f"to start again)" if logged and not finished_checkpoints(out) else "")
+        raise GTRLError(f"--out {out} already exists and is not empty{hint}; pass --resume to "
                         f"continue that run or choose a new folder")
     if args.init is not None and not os.path.isfile(args.init):
         raise GTRLError(f"--init file {args.init!r} does not exist")
     if args.stop_after is not None and args.stop_after < 1:
         raise GTRLError(f"--stop-after must be >= 1, got {args.stop_after}")
     cfg = tc.build(tc.preset(args.preset or "paper"), train_kw, env_kw, model_kw)
-    if args.init is not None and cfg.random_steps > 0 and "random_steps" not in train_kw:
-        # Uniform-random warm-up actions would throw the pre-trained policy's hot start away.
-        print(f"gtrl train: --init: random_steps {cfg.random_steps} -> 0 (the pre-trained policy "
-              f"acts from the first step; pass --random-steps to keep a warm-up)", file=sys.stderr)
-        cfg = dataclass_flags.replace(cfg, random_steps=0)
+    if args.init is not None:
+        hot = tc.hot_start(cfg, train_kw)
+        changed = [f"{k} {getattr(cfg, k)} -> {getattr(hot, k)}" for k in tc.HOT_START
+                   if getattr(cfg, k) != getattr(hot, k)]
+        if changed and not getattr(args, "print_config", False):
+            print(f"gtrl train: --init: hot start from the pre-trained policy: "
+                  f"{', '.join(changed)} (set these flags to override)")
+        cfg = hot
     return cfg, False
 
 
@@ -97,6 +111,11 @@ def run(args) -> int:
         jax.distributed.initialize()
     summary = train(cfg, args.out, resume=resume, init_path=args.init,
                     stop_after=args.stop_after, preset=args.preset or "paper")
+    if summary and "stopped_by" in summary:
+        print(f"gtrl train: {summary['stopped_by']}: stopped after chunk {summary['chunk']} with "
+              f"a checkpoint; continue with `gtrl train --out {args.out} --resume`",
+              file=sys.stderr)
+        return 130
     if summary:
         print(f"gtrl train: {args.out}: {summary['env_steps']} env steps/agent, return "
               f"{summary['return']:.1f} ± {summary['return_std']:.1f}, success "

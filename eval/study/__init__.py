@@ -1,0 +1,98 @@
+"""The paper's evaluation as one program: `gtrl study --scale demo|paper --out DIR`.
+
+Stages (each cached in DIR/<stage>/result.json; a finished stage is skipped on re-run, a killed
+study resumes where it stopped, its training runs through their own resume):
+  methods        learning curves of GoT-SAC, ViT-SAC, ConvNet-SAC and GTRL (collect -> pretrain
+                 -> SAC from the pre-trained GoT), the same env steps; AUC, steps to 50 / 80 %,
+                 training efficiency beside the paper's +129 % / +86 %
+  boxplot        every final policy (+ MultiModal CIL, the expert, the planner baseline when the
+                 project has one) on the fixed evaluation set; success boxplot and outcome table
+  attention      readout attention, rollout, flow on fixed scenes; Gini / Shannon-Wiener indices
+  perturbation   GoT-SAC with its attention weights above 0.995 replaced (average, 10 %)
+  complexity     MACs, FLOPs, parameters, inference ms, training time per 100 k env steps
+  ablation       GTRL curves for heads x blocks
+  generalisation the lab-trained policies in the unseen office and procedural worlds
+  loop           the four-goal loop in the office (distance, time, success, engagements)
+Then DIR/report.md, DIR/report.html (self-contained) and DIR/results.json.
+"""
+from __future__ import annotations
+
+import pathlib
+import subprocess
+import sys
+import time
+
+from gtrl_common.errors import GTRLError
+
+STAGE_ORDER = ("methods", "boxplot", "attention", "perturbation", "complexity", "ablation",
+               "generalisation", "loop")
+
+
+def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
+              budget_minutes: float | None = None, progress: bool = True, log=print) -> dict:
+    """Run (or continue) the study; returns {"done": [...], "incomplete": stage or None,
+    "report": path}. GTRLError for bad input (unknown stage/scale, another study's folder)."""
+    from eval.study import report as report_lib
+    from eval.study.core import StageIncomplete, Study, read_json, write_json
+    from eval.study.scales import scale as get_scale
+    from eval.study.stages import STAGES
+
+    unknown = sorted(set(stages) - set(STAGES)) + sorted(set(force) - set(STAGES))
+    if unknown:
+        raise GTRLError(f"unknown stage(s) {unknown}; the stages are {list(STAGE_ORDER)}")
+    deadline = None if budget_minutes is None else time.monotonic() + 60 * budget_minutes
+    study = Study(pathlib.Path(out), get_scale(scale), world, progress, deadline)
+    study.open()
+    done, incomplete = [], None
+    for stage in [s for s in STAGE_ORDER if s in stages]:
+        path = study.out / stage / "result.json"
+        if path.is_file() and stage not in force:
+            log(f"gtrl study: {stage}: done already ({path})")
+            done.append(stage)
+            continue
+        if deadline is not None and time.monotonic() > deadline:
+            incomplete = stage
+            break
+        log(f"gtrl study: {stage} ...")
+        t0 = time.perf_counter()
+        try:
+            result = STAGES[stage](study)
+        except StageIncomplete as e:
+            log(f"gtrl study: {stage}: stopped at the time budget ({e}); run the same command "
+                f"again to continue")
+            incomplete = stage
+            break
+        result["wall_s"] = round(time.perf_counter() - t0, 1)
+        write_json(path, result)
+        log(f"gtrl study: {stage}: done in {result['wall_s']} s")
+        done.append(stage)
+    results = {s: read_json(study.out / s / "result.json") for s in STAGE_ORDER
+               if (study.out / s / "result.json").is_file()}
+    meta = {"command": " ".join(sys.argv), "commit": _git_commit(), "machine": _machine(),
+            "scale": scale, "world": world}
+    write_json(study.out / "results.json", {"meta": meta, "stages": results})
+    report = report_lib.write_report(study, results, meta)
+    return {"done": done, "incomplete": incomplete, "report": str(report)}
+
+
+def _git_commit() -> str:
+    try:
+        root = pathlib.Path(__file__).resolve().parents[2]
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                              text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _machine() -> dict:
+    import os
+    import platform
+
+    import jax
+    dev = jax.devices()[0]
+    return {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
+            "devices": jax.device_count(), "cpu": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "jax": jax.__version__, "python": platform.python_version()}
+
+
+__all__ = ["run_study", "STAGE_ORDER"]

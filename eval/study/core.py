@@ -1,0 +1,171 @@
+"""The study's shared state: its folder, its scale, the methods' configs and the runs behind them.
+
+Layout of a study folder DIR:
+    study.json            scale, world and the resolved settings (a re-run must match them)
+    demos/                expert demonstrations (train.demos)
+    pretrain/<name>/      imitation pre-training outputs (policy.npz / cil.npz)
+    runs/<name>/          training run folders (train.run; resumed when a study is re-run)
+    <stage>/result.json   a finished stage (written last, atomically): it is skipped on re-run
+    <stage>/*.png         the stage's figures
+    report.md, report.html, results.json
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+from gtrl_common.errors import GTRLError
+
+METHODS = ("got_sac", "vit_sac", "convnet_sac", "gtrl")
+LABELS = {"got_sac": "GoT-SAC", "vit_sac": "ViT-SAC", "convnet_sac": "ConvNet-SAC",
+          "gtrl": "GTRL (pre-trained GoT + SAC)", "cil": "MultiModal CIL", "dwa": "DWA planner",
+          "expert": "privileged expert"}
+ENCODER = {"got_sac": "got", "vit_sac": "vit", "convnet_sac": "convnet", "gtrl": "got"}
+
+
+class StageIncomplete(Exception):
+    """A stage stopped at the study's time budget; the next run of the study continues it."""
+
+
+@dataclasses.dataclass
+class Study:
+    """One study folder at one scale (see the module docstring)."""
+    out: pathlib.Path
+    scale: object                   # eval.study.scales.StudyScale
+    world: str = "lab"
+    progress: bool = True
+    deadline: float | None = None   # time.monotonic() after which training runs stop and save
+
+    # ---- folder --------------------------------------------------------------------------
+    def settings(self) -> dict:
+        return {"scale": self.scale.name, "world": self.world,
+                "sizes": dataclasses.asdict(self.scale)}
+
+    def open(self) -> None:
+        """Create the folder, or check that it holds this same study (never mix two)."""
+        path = self.out / "study.json"
+        if path.is_file():
+            try:
+                saved = json.loads(path.read_text())
+            except (OSError, ValueError) as e:
+                raise GTRLError(f"{path} is unreadable ({e}); choose a new study folder") from None
+            mine = json.loads(json.dumps(self.settings()))
+            if saved != mine:
+                diff = [k for k in mine if saved.get(k) != mine[k]]
+                raise GTRLError(f"{self.out} holds another study ({', '.join(diff)} differ: "
+                                f"{ {k: saved.get(k) for k in diff if k != 'sizes'} }); choose a "
+                                f"new folder for this one")
+            return
+        if self.out.exists() and any(self.out.iterdir()):
+            raise GTRLError(f"{self.out} exists and is not a study folder; choose a new folder")
+        self.out.mkdir(parents=True, exist_ok=True)
+        write_json(path, self.settings())
+
+    def stage_dir(self, stage: str) -> pathlib.Path:
+        d = self.out / stage
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    # ---- configs ---------------------------------------------------------------------------
+    def base_config(self, **train):
+        """The scale's TrainConfig in the study's world (the GoT-SAC method's)."""
+        from train import train_config as tc
+        fields = {"world": self.world, "seeds": self.scale.seeds,
+                  "total_steps": self.scale.total_steps, "progress": self.progress, **train}
+        return tc.build(tc.preset(self.scale.preset), fields, self.scale.env)
+
+    def method_config(self, name: str, **model):
+        from gtrl_common import dataclass_flags
+        from train import train_config as tc
+        cfg = self.base_config()
+        cfg = dataclass_flags.replace(cfg, model=dataclass_flags.replace(
+            cfg.model, encoder=ENCODER[name], **model))
+        return tc.hot_start(cfg, {}) if name == "gtrl" else cfg
+
+    @property
+    def jit_options(self) -> dict:
+        """jax.jit options of the study's evaluations: the preset's fast compile (smoke)."""
+        from train.loop import fast_compile_options
+        return fast_compile_options(self.base_config().fast_compile)
+
+    # ---- data and runs -------------------------------------------------------------------
+    def demos(self):
+        """The expert demonstrations of the study's world (collected once)."""
+        from envs import make_env
+        from envs.expert import Expert
+        from train import demos as demos_io
+
+        folder = self.out / "demos"
+        if not (folder / "manifest.json").is_file():
+            cfg = self.base_config()
+            env = make_env(self.world, cfg.env)
+            frames, goal, action, start, stats = demos_io.collect(
+                env, Expert(env), self.world, self.scale.demo_episodes, seed=0,
+                batch=min(100, self.scale.demo_episodes))
+            demos_io.save(folder, frames, goal, action, start,
+                          {"world": self.world, "seed": 0, "count": self.scale.demo_episodes,
+                           "env": dataclasses.asdict(cfg.env), "collection": stats})
+        return demos_io.load(folder)
+
+    def pretrained(self, name: str, kind: str, model_cfg) -> pathlib.Path:
+        """Imitation pre-training of `kind` (got/vit/convnet/cil) with `model_cfg`, once."""
+        from train import pretrain as pt
+
+        folder = self.out / "pretrain" / name
+        policy = folder / ("cil.npz" if kind == "cil" else "policy.npz")
+        if not policy.is_file():
+            if folder.exists():            # an interrupted pre-training: it is cheap to redo
+                import shutil
+                shutil.rmtree(folder)
+            cfg = pt.PretrainConfig(epochs=self.scale.pretrain_epochs,
+                                    patience=max(3, self.scale.pretrain_epochs // 8))
+            pt.pretrain(self.demos(), model_cfg, cfg, folder, kind=kind, log=lambda *_: None)
+        return policy
+
+    def trained(self, name: str, cfg, init_path=None) -> pathlib.Path:
+        """The run folder of `name`, trained to cfg.total_steps (resumed where it stopped).
+        Raises StageIncomplete when the study's time budget ran out first."""
+        from train import run as run_lib
+        from train.checkpoint import finished_checkpoints
+
+        run_dir = self.out / "runs" / name
+        done = finished_checkpoints(run_dir)
+        if done and max(done) + 1 >= cfg.num_chunks:
+            return run_dir
+        resume = bool(done)
+        if run_dir.exists() and not resume and not run_lib.restartable(run_dir):
+            import shutil               # chunks logged before a kill -9, no checkpoint
+            shutil.rmtree(run_dir)
+        summary = run_lib.train(cfg, run_dir, resume=resume, init_path=None if resume else init_path,
+                                preset=self.scale.preset, deadline=self.deadline)
+        if summary and "stopped_by" in summary:
+            raise StageIncomplete(f"training {name} stopped at chunk {summary['chunk']} "
+                                  f"({summary['stopped_by']})")
+        return run_dir
+
+    def method_run(self, name: str) -> pathlib.Path:
+        """The trained run of one of METHODS (GTRL pre-trains its GoT first)."""
+        cfg = self.method_config(name)
+        init = self.pretrained("got", "got", cfg.model) if name == "gtrl" else None
+        return self.trained(name, cfg, init)
+
+
+def agents(run_dir) -> list[tuple[dict, object]]:
+    """[(params, TrainConfig)] of every agent of a run's newest checkpoint."""
+    from train.policies import load_agent
+    params, cfg, _ = load_agent(run_dir, None, 0)
+    out = [(params, cfg)]
+    for a in range(1, cfg.seeds):
+        out.append((load_agent(run_dir, None, a)[0], cfg))
+    return out
+
+
+def write_json(path, obj) -> None:
+    """Atomic JSON with NaN/inf as null."""
+    from eval.protocol import write_json as protocol_json
+    protocol_json(path, obj)
+
+
+def read_json(path) -> dict:
+    return json.loads(pathlib.Path(path).read_text())

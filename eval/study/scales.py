@@ -1,0 +1,99 @@
+"""The three scales of the study: what each stage trains and evaluates, and how much.
+
+- smoke: every stage in minutes on a CPU, for the tests (tiny images and models, a few hundred
+  env steps): it checks the machinery, not the science.
+- demo: the whole study on a 2-core CPU in about half an hour: the demo preset's 32x24 camera
+  and small models, 1-3 m goals in the lab, 3 seeds, 10 k env steps per agent.
+- paper: 160x120 RGB x 4 frames, the paper's models and hyper-parameters, 5 seeds x 100 k env
+  steps per method, on a GPU (each stage split to fit the device's 10-minute calls).
+A result at one scale is reported as that scale's, never as another's.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from gtrl_common.errors import GTRLError
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyScale:
+    """Sizes of every stage of `gtrl study` at one scale."""
+
+    name: str
+    """smoke | demo | paper."""
+    preset: str
+    """Training preset the methods start from (train/train_config.py)."""
+    seeds: int
+    """Training seeds (agents) per method (paper: 5)."""
+    total_steps: int
+    """Env steps per agent and method (paper: 100 k)."""
+    env: dict = dataclasses.field(default_factory=dict)
+    """EnvConfig overrides on top of the preset's (near goals at demo scale, ...)."""
+    demo_episodes: int = 200
+    """Expert demonstrations for pre-training (paper: 200 human trajectories)."""
+    pretrain_epochs: int = 100
+    """Maximum pre-training epochs (early stopping on validation RMSE)."""
+    eval_seeds: int = 20
+    """Evaluation seeds of the boxplot (paper: 20)."""
+    eval_episodes: int = 50
+    """Episodes per evaluation seed (paper: 50)."""
+    attention_episodes: int = 3
+    """Evaluation episodes whose frames the Gini / Shannon indices average (paper: 3)."""
+    perturb_seeds: int = 20
+    """Further evaluation seeds of the perturbation stage (paper: 20 x 50)."""
+    perturb_episodes: int = 50
+    """Episodes per perturbation seed."""
+    ablation_heads: tuple[int, ...] = (4, 8, 16)
+    """Attention heads of the ablation grid (paper: 4, 8, 16)."""
+    ablation_blocks: tuple[int, ...] = (2, 4, 8)
+    """Transformer blocks of the ablation grid (paper: 2, 4, 8)."""
+    ablation_steps: int = 100_000
+    """Env steps of each ablation run."""
+    ablation_seeds: int = 1
+    """Seeds per ablation combination (paper: one)."""
+    general_worlds: tuple[str, ...] = ("office", "procedural:1", "procedural:2", "procedural:3",
+                                       "procedural:4", "procedural:5")
+    """Worlds the lab-trained policies are evaluated in, unchanged."""
+    general_seeds: int = 20
+    """Evaluation seeds per generalisation world."""
+    general_episodes: int = 50
+    """Episodes per generalisation seed."""
+    loop_repetitions: int = 10
+    """Repetitions of the four-goal loop (paper: a real-robot loop)."""
+    timing_calls: int = 200
+    """Calls timed per inference measurement of the complexity stage."""
+
+
+_TINY = dict(grid=(4, 4), dim=8, blocks=1, heads=1, head_dim=8, mlp_dim=16,
+             actor_hidden=(16, 16), critic_hidden=(16, 8), conv_channels=(4, 8), conv_kernel=3,
+             goal_embed_dim=8)
+NEAR_GOALS = dict(goal_min_distance=1.0, goal_max_distance=3.0)
+
+SCALES = {
+    "smoke": StudyScale(
+        name="smoke", preset="smoke", seeds=2, total_steps=200,
+        env=dict(image_width=16, image_height=12, max_steps=30, **NEAR_GOALS),
+        demo_episodes=8, pretrain_epochs=3, eval_seeds=2, eval_episodes=4,
+        attention_episodes=2, perturb_seeds=2, perturb_episodes=3, ablation_heads=(1, 2),
+        ablation_blocks=(1,), ablation_steps=200, ablation_seeds=2,
+        general_worlds=("office",), general_seeds=1, general_episodes=3, loop_repetitions=2,
+        timing_calls=20),
+    "demo": StudyScale(
+        name="demo", preset="demo", seeds=3, total_steps=10_240,
+        env=dict(image_width=32, image_height=24, max_steps=60, **NEAR_GOALS),
+        demo_episodes=200, pretrain_epochs=40, eval_seeds=20, eval_episodes=50,
+        perturb_seeds=20, perturb_episodes=20, ablation_heads=(2, 4, 8),
+        ablation_blocks=(1, 2, 4), ablation_steps=6_144, general_seeds=10,
+        general_episodes=20, loop_repetitions=10),
+    "paper": StudyScale(name="paper", preset="paper", seeds=5, total_steps=100_000),
+}
+
+
+def scale(name: str) -> StudyScale:
+    """The named scale (GTRLError listing the valid names otherwise)."""
+    if name not in SCALES:
+        raise GTRLError(f"unknown study scale {name!r}; choose one of {sorted(SCALES)}")
+    return SCALES[name]
+
+
+__all__ = ["StudyScale", "SCALES", "scale"]

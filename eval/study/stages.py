@@ -1,0 +1,358 @@
+"""The stages of `gtrl study`: each takes the Study and returns its JSON-ready result (figures
+are written into the stage's folder). See eval/study/__init__.py for what each reproduces."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from eval.study import curves as curve_lib
+from eval.study.core import LABELS, METHODS, Study, agents
+from eval.study.figures import boxplot
+
+# The paper's numbers, beside which the study reports its own.
+PAPER = {
+    "efficiency_vs_vit_pct": 129.0, "efficiency_vs_convnet_pct": 86.0,
+    "gini": {"got_sac": [0.927, 0.848, 0.901], "vit_sac": [0.802, 0.616, 0.695]},
+    "shannon": {"got_sac": [0.896, 1.133, 0.984], "vit_sac": [1.613, 1.807, 1.545]},
+    "perturb_scale_success": 0.625,
+    "complexity": {"got_sac": {"mflops": 36.9, "mparams": 0.46, "inference_ms": 0.24,
+                               "train_h": 3.16},
+                   "vit_sac": {"mflops": 36.2, "mparams": 0.45, "inference_ms": 0.23,
+                               "train_h": 3.10}},
+}
+
+
+def _per_seed(results: list[dict], key: str = "success") -> list[float]:
+    """Per evaluation seed, the mean over agents of `key` (the boxplot's values)."""
+    return np.mean([[r[key] for r in res["per_seed"]] for res in results], axis=0).tolist()
+
+
+def _summary_row(results: list[dict]) -> dict:
+    """Mean over agents of the protocol's summary (success ... time of successful episodes)."""
+    keys = ("success", "collision", "timeout", "return", "path_length", "time_s")
+    return {k: float(np.nanmean([res["summary"][k]["mean"] for res in results])) for k in keys}
+
+
+# ---- 1. methods ---------------------------------------------------------------------------
+
+def methods(study: Study) -> dict:
+    """Learning curves of GoT-SAC, ViT-SAC, ConvNet-SAC and GTRL, the same env steps each."""
+    runs = {name: study.method_run(name) for name in METHODS}
+    curves = {name: curve_lib.seed_curves(run) for name, run in runs.items()}
+    table = {name: curve_lib.summary(c) for name, c in curves.items()}
+    d = study.stage_dir("methods")
+    curve_lib.curves_figure(curves, LABELS, d / "learning_curves.png",
+                            f"{study.world}, {study.scale.name} scale, {study.scale.seeds} seeds "
+                            f"per method (training episodes, stochastic policy)")
+    return {"runs": {k: str(v) for k, v in runs.items()}, "table": table,
+            "efficiency": {"got_vs_vit_pct": curve_lib.efficiency(table["got_sac"], table["vit_sac"]),
+                           "got_vs_convnet_pct": curve_lib.efficiency(table["got_sac"],
+                                                                      table["convnet_sac"]),
+                           "gtrl_vs_got_pct": curve_lib.efficiency(table["gtrl"], table["got_sac"])},
+            "paper": {"got_vs_vit_pct": PAPER["efficiency_vs_vit_pct"],
+                      "got_vs_convnet_pct": PAPER["efficiency_vs_convnet_pct"]},
+            "curves": {k: {"env_steps": v["env_steps"].tolist(),
+                           "success_mean": np.nanmean(v["success"], 0).tolist(),
+                           "return_mean": np.nanmean(v["return"], 0).tolist()}
+                       for k, v in curves.items()}}
+
+
+# ---- 2. boxplot ---------------------------------------------------------------------------
+
+def _evaluate_methods(study: Study, world: str, seeds: int, episodes: int, d,
+                      planner: bool = True) -> dict:
+    """Every final policy (the four methods' agents, CIL, the expert, the planner when the
+    project has one) on `world`'s fixed evaluation set: {name: [result per agent]}."""
+    from envs import make_env
+    from envs.expert import Expert
+    from eval.evaluate import evaluate_expert, evaluate_imitation, evaluate_run
+    from gtrl_common import dataclass_flags
+
+    out = {}
+    for name in METHODS:
+        res = evaluate_run(study.method_run(name), None, world, seeds, episodes, "all",
+                           d / f"eval_{name}_{_tag(world)}.json")
+        out[name] = res["results"]
+    cfg = study.base_config()
+    cil_model = dataclass_flags.replace(study.method_config("convnet_sac").model, encoder="convnet")
+    cil = study.pretrained("cil", "cil", cil_model)
+    jit = study.jit_options
+    out["cil"] = [evaluate_imitation(cil, world, cfg.env, seeds, episodes, jit_options=jit)]
+    env = make_env(world, cfg.env)
+    out["expert"] = [evaluate_expert(env, Expert(env), world, seeds, episodes, jit_options=jit)]
+    if planner:
+        out["dwa"] = [_planner_result(env, world, seeds, episodes, jit)]
+    return out
+
+
+def _planner_result(env, world, seeds, episodes, jit_options):
+    """The classical planner baseline (DWA on a local costmap) on the same set."""
+    from envs.planner import DWAPlanner
+    from eval.planner_eval import evaluate_planner
+    return evaluate_planner(env, DWAPlanner(env), world, seeds, episodes,
+                            jit_options=jit_options)
+
+
+def _tag(world: str) -> str:
+    return str(world).replace(":", "_").replace("/", "_")
+
+
+def boxplot_stage(study: Study) -> dict:
+    """Success boxplot over evaluation seeds and the outcome table of every final policy."""
+    s = study.scale
+    d = study.stage_dir("boxplot")
+    evaluated = _evaluate_methods(study, study.world, s.eval_seeds, s.eval_episodes, d)
+    groups = {LABELS[k]: _per_seed(v) for k, v in evaluated.items()}
+    boxplot(groups, d / "success_boxplot.png", "success rate per evaluation seed",
+            f"{study.world}: {s.eval_seeds} seeds x {s.eval_episodes} episodes, "
+            f"deterministic policies ({s.name} scale)")
+    return {"per_seed_success": {k: _per_seed(v) for k, v in evaluated.items()},
+            "table": {k: _summary_row(v) for k, v in evaluated.items()},
+            "agents": {k: len(v) for k, v in evaluated.items()}}
+
+
+# ---- 3. attention -------------------------------------------------------------------------
+
+def scenes(world: str, grid) -> list[dict]:
+    """Fixed scenes (by start pose, never by picking frames) for the attention figures. In the
+    lab: a T-junction with the goal behind the middle island's furniture, an open corridor, and
+    a pose facing furniture with a query on an obstacle patch. Query patches follow the paper's
+    (59th, 60th: bottom row, drivable floor; 34th: a middle-row patch on an obstacle), scaled
+    to the grid; elsewhere the first evaluation episodes' starts."""
+    rows, cols = grid
+    floor = (rows - 1) * cols + cols // 2 - 1
+    obstacle = (rows // 2) * cols + cols // 4
+    if world == "lab":
+        return [
+            {"name": "T-junction, goal behind the island", "pose": (-6.2, -2.6, math.pi / 2),
+             "goal": (-1.0, 3.2), "query": floor},
+            {"name": "open corridor", "pose": (-3.0, -2.6, 0.0), "goal": (3.5, -2.6),
+             "query": floor + 1},
+            {"name": "facing furniture, query on an obstacle", "pose": (3.7, 0.4, math.pi),
+             "goal": (4.5, 3.4), "query": obstacle},
+        ]
+    return [{"name": f"evaluation episode {i}", "pose": None, "goal": None, "query": q}
+            for i, q in enumerate((floor, floor + 1, obstacle))]
+
+
+def attention(study: Study) -> dict:
+    """Readout attention, rollout and flow on fixed scenes; Gini and Shannon-Wiener indices of
+    the readout attention over the frames of fixed evaluation episodes (GoT vs ViT)."""
+    import jax
+
+    from envs import make_env
+    from eval import attention as att
+    from eval import protocol
+    from eval.video import record_episodes
+    from gtrl_jax.networks import make_networks
+
+    d = study.stage_dir("attention")
+    out = {"definition": ("readout attention: row 0 (goal token / class token) of the last "
+                          "block, averaged over heads, over the patch keys (key 0 dropped), "
+                          "renormalised; Gini = mean absolute difference / (2 mean); "
+                          "Shannon-Wiener H = -sum p ln p (natural log); per frame, averaged "
+                          "over the frames of each episode"),
+           "models": {}, "paper": {"gini": PAPER["gini"], "shannon": PAPER["shannon"]}}
+    for name in ("got_sac", "vit_sac"):
+        params, cfg = agents(study.method_run(name))[0]
+        env = make_env(study.world, cfg.env)
+        nets = make_networks(cfg.model, cfg.image_shape)
+        if nets.config.encoder == "vit" and nets.config.vit_pool != "cls":
+            out["models"][name] = {"skipped": "mean-pool ViT has no readout token"}
+            continue
+        encode = jax.jit(lambda p, o: nets.encode(p, o, return_attention=True))
+        rows, figure_rows = [], []
+        keys = protocol.evaluation_keys(study.world, 1, 3).reshape(-1, 2)
+        for i, scene in enumerate(scenes(study.world, cfg.model.grid)):
+            state = (env.reset_to(keys[i], scene["pose"], scene["goal"]) if scene["pose"]
+                     else env.reset(keys[i]))
+            obs = jax.tree_util.tree_map(lambda x: x[None], state.obs)
+            _, attn = encode(params, obs)
+            attn = [np.asarray(a[0], np.float64) for a in attn]        # blocks x (heads, T, T)
+            frame = np.asarray(state.obs["image"][..., -cfg.env.channels:])
+            frame = np.repeat(frame, 3, -1) if frame.shape[-1] == 1 else frame
+            goal = np.asarray(state.obs["goal"])
+            readout = att.readout_attention(attn[-1]).mean(0)
+            q = 1 + scene["query"]
+            rollout = att.rollout(attn)[q, 1:]
+            flow = att.attention_flow(attn, output_token=q)[1:]
+            for label, values, query in (("readout token, last block", readout, None),
+                                         (f"rollout from patch {scene['query']}", rollout, scene["query"]),
+                                         (f"flow into patch {scene['query']}", flow, scene["query"])):
+                figure_rows.append({"image": frame, "goal": goal, "values": values,
+                                    "grid": cfg.model.grid, "query_patch": query,
+                                    "title": f"{scene['name']}\n{label}"})
+            rows.append({"scene": scene["name"], "pose": scene["pose"], "goal": scene["goal"],
+                         "query_patch": scene["query"],
+                         "readout_per_block_head": [att.readout_attention(a).tolist() for a in attn]})
+        att.save_attention_grid(figure_rows, d / f"attention_{name}.png")
+        episodes = record_episodes(env, nets, params,
+                                   protocol.evaluation_keys(study.world, 1,
+                                                            study.scale.attention_episodes).reshape(-1, 2),
+                                   cfg.env.max_steps, study.jit_options)
+        gini = [float(np.mean(att.gini(ep["attention"]))) for ep in episodes]
+        shannon = [float(np.mean(att.shannon(ep["attention"]))) for ep in episodes]
+        out["models"][name] = {"scenes": rows, "gini_per_episode": gini,
+                               "shannon_per_episode": shannon,
+                               "frames_per_episode": [len(ep["frames"]) for ep in episodes],
+                               "max_weight": float(max(np.max(ep["attention"]) for ep in episodes))}
+    return out
+
+
+# ---- 4. perturbation ----------------------------------------------------------------------
+
+def perturbation(study: Study) -> dict:
+    """GoT-SAC with its strongest attention weights replaced (eval/perturbation.py)."""
+    from envs import make_env
+    from eval.perturbation import perturbation_boxplot, perturbation_study
+
+    params, cfg = agents(study.method_run("got_sac"))[0]
+    env = make_env(study.world, cfg.env)
+    res = perturbation_study(env, cfg.model, cfg.image_shape, params, study.world,
+                             study.scale.perturb_seeds, study.scale.perturb_episodes,
+                             jit_options=study.jit_options)
+    perturbation_boxplot(res, study.stage_dir("perturbation") / "perturbation_boxplot.png")
+    return {**res, "paper": {"scale_success": PAPER["perturb_scale_success"]}}
+
+
+# ---- 5. complexity ------------------------------------------------------------------------
+
+def complexity(study: Study) -> dict:
+    """MACs, XLA FLOPs, parameters, inference time (JAX batch 1 on this machine's default
+    device; the numpy runtime on one CPU thread) and training wall time per 100 k env steps."""
+    import platform
+
+    import jax
+
+    from gtrl_jax import complexity as cx
+    from gtrl_jax import inference
+    from gtrl_jax.networks import make_networks
+    from train.policies import export_agent
+    from train.run_log import read_csv
+
+    d = study.stage_dir("complexity")
+    dev = jax.devices()[0]
+    out = {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
+           "cpu": platform.processor() or platform.machine(), "models": {},
+           "paper": PAPER["complexity"], "paper_machine": "GTX 1660 SUPER"}
+    for name in ("got_sac", "vit_sac"):
+        run = study.method_run(name)
+        params, cfg = agents(run)[0]
+        report = cx.model_complexity(cfg.model, cfg.image_shape)
+        nets = make_networks(cfg.model, cfg.image_shape)
+        rng = np.random.default_rng(0)
+        image = rng.integers(0, 256, (1, *cfg.image_shape), np.uint8)
+        obs = {"image": image, "goal": np.array([[0.4, 0.1]], np.float32)}
+        act = jax.jit(nets.deterministic_action)
+        jax_ms = _median_ms(lambda: jax.block_until_ready(act(params, obs)), study.scale.timing_calls)
+        export_agent(run, None, 0, d / f"{name}.npz")
+        policy = inference.load(d / f"{name}.npz")
+        numpy_ms = _median_ms(lambda: policy.act_normalized(image[0], obs["goal"][0]),
+                              study.scale.timing_calls)
+        rows = read_csv(run / "metrics.csv")
+        train_h = rows[-1]["wall_s"] / rows[-1]["env_steps"] * 1e5 / 3600
+        out["models"][name] = {
+            "params_actor": report["params"]["actor"], "macs_actor": report["per_sample"]["actor"]["macs"],
+            "xla_flops_actor": report["per_sample"]["actor"]["flops"],
+            "inference_ms_jax": jax_ms, "inference_ms_numpy": numpy_ms,
+            "train_hours_per_100k_steps": train_h, "train_seeds_together": cfg.seeds}
+    return out
+
+
+def _median_ms(fn, calls: int) -> float:
+    fn()
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+# ---- 6. ablation --------------------------------------------------------------------------
+
+def ablation(study: Study) -> dict:
+    """GTRL curves for every heads x blocks combination, one seed each (one after another:
+    different shapes compile to different programs)."""
+    from gtrl_common import dataclass_flags
+    from gtrl_jax import complexity as cx
+
+    s = study.scale
+    curves, table = {}, {}
+    gtrl = study.method_config("gtrl")
+    for blocks in s.ablation_blocks:
+        for heads in s.ablation_heads:
+            name = f"gtrl_h{heads}_b{blocks}"
+            cfg = study.method_config("gtrl", heads=heads, blocks=blocks)
+            cfg = dataclass_flags.replace(cfg, seeds=s.ablation_seeds, total_steps=s.ablation_steps)
+            if cfg == gtrl:            # the methods stage's GTRL run is this combination
+                run = study.method_run("gtrl")
+            else:
+                pre = "got" if cfg.model == gtrl.model else f"got_h{heads}_b{blocks}"
+                run = study.trained(f"ablation/{name}", cfg, study.pretrained(pre, "got", cfg.model))
+            curves[name] = curve_lib.seed_curves(run)
+            report = cx.model_complexity(cfg.model, cfg.image_shape)
+            table[name] = {**curve_lib.summary(curves[name]), "heads": heads, "blocks": blocks,
+                           "params_actor": report["params"]["actor"],
+                           "macs_actor": report["per_sample"]["actor"]["macs"]}
+    labels = {k: f"{v['heads']} heads x {v['blocks']} blocks" for k, v in table.items()}
+    curve_lib.curves_figure(curves, labels, study.stage_dir("ablation") / "ablation_curves.png",
+                            f"GTRL heads x blocks ablation, {s.ablation_seeds} seed(s) each, "
+                            f"{s.ablation_steps} env steps ({s.name} scale)")
+    best = max(table, key=lambda k: table[k]["auc_success"])
+    return {"table": table, "fastest": best, "paper_fastest": "8 blocks x 16 heads"}
+
+
+# ---- 7. generalisation --------------------------------------------------------------------
+
+def generalisation(study: Study) -> dict:
+    """The lab-trained policies, unchanged, in the unseen office and in procedural worlds."""
+    s = study.scale
+    d = study.stage_dir("generalisation")
+    table = {}
+    for world in s.general_worlds:     # the learned policies and the expert (the planner is
+        evaluated = _evaluate_methods(study, world, s.general_seeds, s.general_episodes, d,
+                                      planner=False)   # not trained anywhere)
+        table[world] = {k: _summary_row(v) for k, v in evaluated.items()}
+    return {"trained_in": study.world, "seeds": s.general_seeds, "episodes": s.general_episodes,
+            "table": table}
+
+
+# ---- 8. loop ------------------------------------------------------------------------------
+
+def loop(study: Study) -> dict:
+    """The four-goal loop in the office (the paper's real-robot table), per method: distance,
+    time, success within a minute and engagements per goal (eval/loop_navigation.py)."""
+    import jax
+
+    from envs import make_env
+    from eval import loop_navigation as ln
+    from gtrl_jax.networks import make_networks
+
+    world = "office"
+    route = ln.LOOP_ROUTES[world]
+    summaries, records = {}, {}
+    paths, env0 = None, None
+    for name in METHODS:
+        params, cfg = agents(study.method_run(name))[0]
+        env = make_env(world, cfg.env)
+        if paths is None:          # the same env config for every method: one expert path
+            paths, env0 = ln.expert_paths(env, route), env
+        nets = make_networks(cfg.model, cfg.image_shape)
+        policy = ln.obs_policy(lambda obs, p=params, n=nets: n.deterministic_action(p, obs))
+        keys = jax.random.split(jax.random.PRNGKey(2024), study.scale.loop_repetitions)
+        run = jax.jit(lambda k, e=env, pol=policy: ln.run_loop(e, pol, route, k, put_back=paths))
+        records[name] = jax.tree_util.tree_map(np.asarray, run(keys))
+        summaries[name] = ln.summarise_legs(records[name], env.dt)
+    ln.loop_figure(env0.world, records, study.stage_dir("loop") / "loop_trajectories.png")
+    return {"world": world, "route": {"start": list(route.start), "goals": [list(g) for g in route.goals]},
+            "repetitions": study.scale.loop_repetitions,
+            "table_markdown": ln.loop_table({LABELS[k]: v for k, v in summaries.items()}),
+            "results": summaries}
+
+
+STAGES = {"methods": methods, "boxplot": boxplot_stage, "attention": attention,
+          "perturbation": perturbation, "complexity": complexity, "ablation": ablation,
+          "generalisation": generalisation, "loop": loop}

@@ -1,0 +1,163 @@
+"""Run folders survive what users do to them: a failed start, two processes, Ctrl-C/SIGTERM,
+flipped bytes in a checkpoint, a full disk; every failure is one line, never a traceback."""
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from gtrl_jax import policy_file
+from train import checkpoint, cli, run, run_log
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SMOKE = ["train", "--preset", "smoke", "--no-progress"]
+
+
+def _one_line(capsys, message):
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err, err
+    return err
+
+
+def _interrupted_folder(tmp_path):
+    """What a run killed during its first compile leaves: config.json, an empty checkpoints/."""
+    out = tmp_path / "r"
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "config.json").write_text("{}")
+    return out
+
+
+@pytest.mark.slow
+def test_bad_init_creates_nothing(tmp_path, capsys, smoke_run_dir):
+    out = tmp_path / "r"
+    bad = tmp_path / "nan.npz"
+    from train.policies import export_agent
+    export_agent(smoke_run_dir["dir"], None, 0, tmp_path / "good.npz")
+    meta, arrays = policy_file.read(tmp_path / "good.npz")
+    arrays["actor/mean/bias"] = np.full_like(arrays["actor/mean/bias"], np.nan)
+    np.savez(bad, **arrays, **{policy_file.META_KEY: np.frombuffer(json.dumps(meta).encode(), np.uint8)})
+    assert cli.main([*SMOKE, "--out", str(out), "--init", str(bad)]) == 2
+    _one_line(capsys, "NaN or inf")
+    assert not out.exists()
+
+
+def test_a_folder_that_stopped_before_its_first_checkpoint_restarts(tmp_path, capsys):
+    out = _interrupted_folder(tmp_path)
+    assert run.restartable(out)
+    assert cli.main([*SMOKE, "--out", str(out), "--resume"]) == 2
+    _one_line(capsys, "without --resume to start it afresh")
+    assert cli.main([*SMOKE, "--out", str(out), "--print-config"]) == 0
+    assert "starting afresh" in capsys.readouterr().err
+    # a logged chunk without a checkpoint is not silently thrown away
+    (out / "metrics.csv").write_text("chunk,env_steps\n0,100\n")
+    assert not run.restartable(out)
+    assert cli.main([*SMOKE, "--out", str(out), "--print-config"]) == 2
+    _one_line(capsys, "holds no checkpoint to resume")
+
+
+def test_export_and_eval_of_a_folder_without_checkpoint_say_so(tmp_path, capsys):
+    out = _interrupted_folder(tmp_path)
+    shutil.rmtree(out / "checkpoints")
+    for argv in (["export", "--run", str(out), "--out", str(tmp_path / "p.npz")],
+                 ["eval", "--run", str(out)]):
+        assert cli.main(argv) == 2
+        err = _one_line(capsys, "stopped before the first one was saved")
+        assert "--resume" not in err
+
+
+@pytest.mark.slow
+def test_second_process_on_a_run_folder_is_refused(tmp_path, capsys, smoke_run_dir):
+    out = tmp_path / "r"
+    shutil.copytree(smoke_run_dir["dir"], out)
+    with run.RunLock(out):                     # as if another `gtrl train` held the folder
+        assert cli.main([*SMOKE, "--out", str(out), "--resume", "--total-steps", "300"]) == 2
+        _one_line(capsys, f"process {os.getpid()}")
+    # a stale lock (its process is gone: no flock held) does not block
+    (out / ".gtrl.lock").write_text("process 999999 on elsewhere since long ago\n")
+    with run.RunLock(out):
+        pass
+
+
+@pytest.mark.slow
+def test_sigterm_saves_a_checkpoint_and_says_resume(tmp_path):
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-m", "train.cli", *SMOKE, "--out", str(out), "--total-steps",
+           "100000", "--checkpoint-every", "1000"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    deadline = time.time() + 300
+    while run.logged_chunks(out) < 1 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "--resume" in err and "Traceback" not in err
+    assert checkpoint.finished_checkpoints(out)
+    resumed = subprocess.run([sys.executable, "-m", "train.cli", "train", "--out", str(out),
+                              "--resume", "--total-steps", str(100 * (max(
+                                  checkpoint.finished_checkpoints(out)) + 2))],
+                             cwd=ROOT, capture_output=True, text=True,
+                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert resumed.returncode == 0, resumed.stderr
+
+
+@pytest.mark.slow
+def test_flipped_bytes_in_a_checkpoint_are_detected(tmp_path, capsys, smoke_run_dir):
+    out = tmp_path / "r"
+    shutil.copytree(smoke_run_dir["dir"], out)
+    newest = max(checkpoint.finished_checkpoints(out))
+    step = out / "checkpoints" / str(newest)
+    assert (step / checkpoint.CHECKSUMS).is_file()
+    largest = max((p for p in (step / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    data = bytearray(largest.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 64] = bytes(b ^ 0x5A for b in data[middle:middle + 64])
+    largest.write_bytes(bytes(data))            # same size, different bytes
+    assert cli.main(["train", "--out", str(out), "--resume", "--total-steps", "300"]) == 2
+    err = _one_line(capsys, "is corrupt")
+    assert f"resume from checkpoint {newest - 1}" in err
+    # evaluation reads the params item only, which is intact
+    assert checkpoint.verify_checksums(step, ("params", "meta")) is None
+
+
+@pytest.mark.slow
+def test_a_full_disk_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch, smoke_run_dir):
+    out = tmp_path / "r"
+    shutil.copytree(smoke_run_dir["dir"], out)
+    # 1 MB free: less than the next checkpoint needs (a real full disk, where one can be
+    # mounted, gives the same: the space check runs before orbax writes anything)
+    monkeypatch.setattr(shutil, "disk_usage",
+                        lambda p: shutil._ntuple_diskusage(10 << 30, 10 << 30, 1 << 20))
+    code = cli.main(["train", "--out", str(out), "--resume", "--total-steps", "300"])
+    assert code == 1
+    _one_line(capsys, "no space left for a checkpoint")
+    assert checkpoint.finished_checkpoints(out) == checkpoint.finished_checkpoints(smoke_run_dir["dir"])
+    assert not list((out / "checkpoints").glob("*tmp*"))
+
+
+@pytest.mark.slow
+def test_one_line_errors_for_export_and_unknown_flags(tmp_path, capsys, smoke_run_dir):
+    folder = tmp_path / "x.npz"
+    folder.mkdir()
+    assert cli.main(["export", "--run", str(smoke_run_dir["dir"]), "--out", str(folder)]) == 2
+    _one_line(capsys, "is a folder")
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["export", "--run", str(smoke_run_dir["dir"]), "--out", "p.npz", "--no-such-flag"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "usage: gtrl export" in err and "unrecognized arguments: --no-such-flag" in err
+
+
+def test_divergence_message_blames_the_init_file_when_there_is_one():
+    metrics = {"critic_loss": np.array([np.nan]), "actor_loss": np.array([0.0]),
+               "alpha_loss": np.array([0.0])}
+    with pytest.raises(run_log.TrainingDiverged, match="Lower the learning rates"):
+        run_log.check_finite(0, metrics)
+    with pytest.raises(run_log.TrainingDiverged, match="pre-trained weights in p.npz"):
+        run_log.check_finite(0, metrics, "the run started from the pre-trained weights in p.npz")

@@ -1,0 +1,81 @@
+"""`gtrl study`: the curve numbers on hand-made curves, bad input as one line, and the whole
+study at smoke scale (every figure, report.md/.html, results.json; a re-run skips finished
+stages; a stopped study continues)."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from eval.study import curves
+from train import cli
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def test_curve_numbers_by_hand():
+    steps = [100, 200, 300, 400]
+    assert curves.auc(steps, [0.0, 0.5, 1.0, 1.0]) == pytest.approx((0.25 + 0.75 + 1.0) * 100 / 300)
+    assert curves.auc(steps, [0.2, math.nan, 0.2, 0.2]) == pytest.approx(0.2)   # gaps skipped
+    assert curves.steps_to(steps, [0.1, 0.49, 0.5, 0.9], 0.5) == 300
+    assert curves.steps_to(steps, [0.1, 0.2, 0.3, 0.4], 0.8) is None
+    a, b = {"auc_success": 0.6}, {"auc_success": 0.25}
+    assert curves.efficiency(a, b) == pytest.approx(140.0)
+    assert math.isnan(curves.efficiency(a, {"auc_success": 0.0}))
+
+
+def test_bad_input_is_one_line_and_overwrites_nothing(tmp_path, capsys):
+    assert cli.main(["study", "--out", str(tmp_path / "a"), "--stages", "bogus"]) == 2
+    assert "unknown stage" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["study", "--scale", "huge", "--out", str(tmp_path / "a")])
+    assert exc.value.code == 2
+    capsys.readouterr()                                  # argparse's usage of that error
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "study.json").write_text(json.dumps({"scale": "paper", "world": "lab", "sizes": {}}))
+    before = (other / "study.json").read_text()
+    assert cli.main(["study", "--scale", "smoke", "--out", str(other), "--stages", "methods"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "holds another study" in err
+    assert (other / "study.json").read_text() == before and sorted(p.name for p in other.iterdir()) == ["study.json"]
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x").write_text("x")
+    assert cli.main(["study", "--scale", "smoke", "--out", str(tmp_path / "busy")]) == 2
+    assert "not a study folder" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_smoke_study_end_to_end(tmp_path, capsys):
+    out = tmp_path / "study"
+    # a first, partial run (as a killed study leaves it): the methods stage only
+    assert cli.main(["study", "--scale", "smoke", "--out", str(out), "--stages", "methods",
+                     "--no-progress"]) == 0
+    assert cli.main(["study", "--scale", "smoke", "--out", str(out), "--no-progress"]) == 0
+    log = capsys.readouterr().out
+    assert "methods: done already" in log
+    stages = ("methods", "boxplot", "attention", "perturbation", "complexity", "ablation",
+              "generalisation", "loop")
+    pngs = list(out.glob("*/*.png"))
+    assert {p.parent.name for p in pngs} == set(stages) - {"complexity", "generalisation"}
+    for p in pngs:
+        assert p.read_bytes()[:8] == PNG and p.stat().st_size > 2000, p
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["stages"]) == set(stages)
+    assert results["meta"]["scale"] == "smoke" and results["meta"]["machine"]["device"]
+    report = (out / "report.md").read_text()
+    for heading in ("Methods", "Success on the fixed evaluation set", "Attention", "perturbation",
+                    "Complexity", "ablation", "Generalisation", "loop"):
+        assert heading.lower() in report.lower()
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == len(pngs)
+    t = results["stages"]["methods"]["table"]
+    assert set(t) == {"got_sac", "vit_sac", "convnet_sac", "gtrl"}
+    for row in results["stages"]["boxplot"]["per_seed_success"].values():
+        assert all(0.0 <= v <= 1.0 for v in row)
+    gini = results["stages"]["attention"]["models"]["got_sac"]["gini_per_episode"]
+    assert len(gini) == 2 and all(0.0 <= g <= 1.0 for g in gini)
+    # a finished study re-runs in seconds: every stage is skipped
+    assert cli.main(["study", "--scale", "smoke", "--out", str(out), "--no-progress"]) == 0
+    assert capsys.readouterr().out.count("done already") == len(stages)
+    assert np.isfinite(results["stages"]["complexity"]["models"]["got_sac"]["inference_ms_numpy"])
