@@ -14,11 +14,16 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# Test files run in parallel, one worker per core (at most 4); a file's tests stay on one
+# worker so that module fixtures are built once. TEST_WORKERS=0 runs in this process.
+TEST_WORKERS ?= auto
+PYTEST := JAX_PLATFORMS=cpu $(BIN)/python -m pytest -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile
+
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest --durations=15
+	$(PYTEST) --durations=15
 
 test-quick: $(STAMP)
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -m "not slow" --durations=10
+	$(PYTEST) -m "not slow" --durations=10
 
 demo: $(STAMP)
 	JAX_PLATFORMS=cpu $(BIN)/gtrl demo --out runs/demo

@@ -9,7 +9,8 @@
 #
 # Steps: env (env throughput), train (training throughput), gvv (GTRL vs vanilla on lab),
 # profile (XLA cost analysis + device-kernel trace of the SAC update, then PROFILE_VARIANTS),
-# study (the paper-scale study stages of STUDY_ARGS, e.g. "--stages methods --budget-minutes 8").
+# study (the paper-scale study stages of STUDY_ARGS, e.g. "--stages methods --budget-minutes 8"),
+# planner (the DWA baseline on the fixed 20 x 50 evaluation sets of PLANNER_WORLDS).
 set -u
 OUT=${OUT:-/tmp/gpu_all}
 STAGE=$(mktemp -d)
@@ -56,7 +57,11 @@ for s in $STEPS; do
              done ;;
     study) step study "${STUDY_CAP:-500}" python3 -m train.cli study --scale paper \
              --out "$STAGE/study_paper" --no-progress $STUDY_ARGS ;;
-    *) echo "unknown step $s (env, train, gvv, profile, study)" | tee -a "$OUT/summary.txt" ;;
+    planner) for w in ${PLANNER_WORLDS:-lab office}; do
+               step "planner_$w" "${PLANNER_CAP:-150}" python3 -m train.cli baseline --world "$w" \
+                 --batch 1000 --json "$STAGE/baseline_dwa_$w.json"
+             done ;;
+    *) echo "unknown step $s (env, train, gvv, profile, study, planner)" | tee -a "$OUT/summary.txt" ;;
   esac
 done
 true

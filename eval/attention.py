@@ -14,8 +14,6 @@ in their forward pass); it runs on numpy or, with `xp=jax.numpy`, inside a jitte
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -300,13 +298,6 @@ def save_attention_grid(rows: Sequence[dict], path) -> Path:
     for row, ax in zip(rows, axes):
         attention_figure(row["image"], row["goal"], row["values"], row["grid"],
                          query_patch=row.get("query_patch"), title=row.get("title"), ax=ax)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=110)
-        os.chmod(tmp, 0o644)          # mkstemp makes it 0600
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    from eval.figures import save_figure
+    save_figure(fig, path)
     return path

@@ -26,7 +26,9 @@ expert's own loop from the route's exact start.
 
 Policies act on the batched NavEnv State (as in envs.rollout): `policy(state) -> (R, 2)`
 actions. A learned policy sees only `state.obs` (wrap it with `obs_policy`); the privileged
-expert (`expert_policy`) reads the pose and `state.info["leg"]`, the current leg index.
+expert (`expert_policy`) reads the pose and `state.info["leg"]`, the current leg index. A policy
+with a memory of its own (the DWA planner's scans and velocity: `planner_policy`) is a
+`StatefulPolicy(init(state) -> carry, act(state, carry) -> (actions, carry))`.
 
     paths = expert_paths(env, LOOP_ROUTES["office"])
     run = jax.jit(lambda k: run_loop(env, obs_policy(lambda o: nets.deterministic_action(p, o)),
@@ -119,6 +121,35 @@ def jittered_starts(env, route: LoopRoute, keys):
 
 
 # ---------------------------------------------------------------------------------- policies
+class StatefulPolicy(NamedTuple):
+    """A loop policy that carries state of its own from step to step (a pytree)."""
+    init: object        # init(batched State) -> carry
+    act: object         # act(batched State, carry) -> ((R, 2) actions, carry)
+
+
+def planner_policy(planner, seed: int = 0) -> StatefulPolicy:
+    """The classical baseline (envs/planner.py DWAPlanner) as a loop policy: it carries the
+    planner state; at each new leg its progress watch (patience) starts again, its scan memory
+    is kept (the marks are in the odometry frame). Laser noise from fold_in(seed, step, rep)."""
+    base = jax.random.PRNGKey(seed)
+
+    def init(state):
+        return {"planner": jax.vmap(planner.init)(state), "leg": state.info["leg"],
+                "t": jnp.int32(0)}
+
+    def act(state, carry):
+        p = carry["planner"]
+        fresh = state.info["leg"] != carry["leg"]
+        p = p._replace(best_dist=jnp.where(fresh, jnp.float32(1e6), p.best_dist),
+                       stall=jnp.where(fresh, 0, p.stall))
+        step_key = jax.random.fold_in(base, carry["t"])
+        keys = jax.vmap(lambda i: jax.random.fold_in(step_key, i))(jnp.arange(fresh.shape[0]))
+        actions, p = jax.vmap(planner.action)(state, p, keys)
+        return actions, {"planner": p, "leg": state.info["leg"], "t": carry["t"] + 1}
+
+    return StatefulPolicy(init, act)
+
+
 def obs_policy(fn):
     """A loop policy from a batched observation policy `fn(obs) -> actions` (what learners see)."""
     return lambda state: fn(state.obs)
@@ -169,15 +200,18 @@ def loop_from(env, policy, route: LoopRoute, starts, keys, leg_time_s: float = 6
     state = jax.vmap(lambda k, p: env.reset_to(k, p, goals[0]))(keys, starts)
     state = state.replace(info={**state.info, "leg": jnp.zeros(starts.shape[0], jnp.int32)})
     step = jax.vmap(functools.partial(_loop_step, env, goals, leg_steps, radius, put_back))
+    if not isinstance(policy, StatefulPolicy):
+        policy = StatefulPolicy(lambda _: (), lambda s, c, fn=policy: (fn(s), c))
 
     def live(carry):
-        state, clock = carry
-        state, clock, record = step(state, clock, policy(state))
-        return (state, clock), record
+        state, clock, memory = carry
+        action, memory = policy.act(state, memory)
+        state, clock, record = step(state, clock, action)
+        return (state, clock, memory), record
 
     def idle(carry):
         # every repetition is done: skip the policy, physics and rendering of the remaining steps
-        state, _ = carry
+        state = carry[0]
         pose, leg = state.info["pose"], state.info["leg"]
         off = jnp.zeros_like(leg, bool)
         return carry, {"pose": pose, "driven": pose, "leg": leg, "active": off, "reached": off,
@@ -187,7 +221,8 @@ def loop_from(env, policy, route: LoopRoute, starts, keys, leg_time_s: float = 6
         return jax.lax.cond(jnp.any(carry[0].info["leg"] < legs), live, idle, carry)
 
     clock = jnp.zeros(starts.shape[0], jnp.int32)
-    _, records = jax.lax.scan(body, (state, clock), None, length=legs * leg_steps)
+    _, records = jax.lax.scan(body, (state, clock, policy.init(state)), None,
+                              length=legs * leg_steps)
     return {**records, "start_pose": starts, "goals": goals}
 
 
@@ -441,5 +476,5 @@ def _with_legend(img, methods: list):
 
 __all__ = ["JITTER_CANDIDATES", "JITTER_XY", "JITTER_YAW", "LOOP_ROUTES", "LegPaths", "LoopRoute",
            "check_route", "expert_paths", "expert_policy", "jittered_starts", "leg_step_count",
-           "loop_figure", "loop_from", "loop_table", "nearest_path_pose", "obs_policy", "run_loop",
-           "summarise_legs"]
+           "loop_figure", "loop_from", "loop_table", "nearest_path_pose", "obs_policy",
+           "planner_policy", "run_loop", "StatefulPolicy", "summarise_legs"]

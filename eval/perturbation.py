@@ -23,8 +23,6 @@ separate entry. The paper's rule itself is never changed.
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from pathlib import Path
 
 import jax
@@ -168,37 +166,16 @@ def perturbation_study(env, model_cfg, image_shape, params, world: str, num_seed
 
 def perturbation_boxplot(results: dict, path) -> Path:
     """PNG boxplot of per-seed success rate, normal vs each perturbation mode (the paper's
-    figure: median line, star = mean); atomic write (temp file + os.replace). Returns path."""
-    from matplotlib.figure import Figure
+    figure: median line, star = mean); atomic write. Returns path."""
+    from eval.figures import boxplot
 
     modes = list(results.get("modes", {}))
     if not modes:
         raise GTRLError("perturbation_boxplot needs perturbation_study results with 'modes'")
-    data = [[row["success"] for row in results["modes"][m]["per_seed"]] for m in modes]
-    fig = Figure(figsize=(1.4 + 1.3 * len(modes), 3.6), layout="constrained")
-    ax = fig.subplots()
-    ax.boxplot(data, showmeans=True, medianprops={"color": "tab:orange", "lw": 2},
-               meanprops={"marker": "*", "markerfacecolor": "tab:green",
-                          "markeredgecolor": "tab:green", "markersize": 10})
-    ax.set_xticks(range(1, len(modes) + 1), [LABELS.get(m, m) for m in modes], fontsize=8)
-    ax.set_ylabel("success rate per evaluation seed")
-    ax.set_ylim(-0.05, 1.05)
-    title = (f"{len(data[0])} seeds x {results.get('episodes_per_seed', '?')} episodes, "
-             f"threshold {results.get('threshold', '?')}")
+    groups = {LABELS.get(m, m): [row["success"] for row in results["modes"][m]["per_seed"]]
+              for m in modes}
+    title = (f"{results.get('num_seeds', '?')} seeds x {results.get('episodes_per_seed', '?')} "
+             f"episodes, threshold {results.get('threshold', '?')}")
     if results.get("threshold_never_reached"):
         title += "\n(no weight exceeded the threshold)"
-    ax.set_title(title, fontsize=9)
-    return _save_png(fig, Path(path))
-
-
-def _save_png(fig, path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=110)
-        os.chmod(tmp, 0o644)          # mkstemp makes it 0600
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return path
+    return boxplot(groups, path, "success rate per evaluation seed", title)

@@ -24,6 +24,16 @@ from train import compile_cache  # noqa: E402
 
 compile_cache.enable()
 
+# The longest files start first, so that with pytest-xdist (make test) they do not end alone.
+LONG_FIRST = ("test_study.py", "test_planner.py", "test_train.py", "test_run_folders.py",
+              "test_readme.py", "test_loop_navigation.py", "test_export.py", "test_pretrain.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable: keeps the rest
+
+
 SMOKE = tc.build(tc.preset("smoke"), {"seeds": 2, "progress": False})
 
 

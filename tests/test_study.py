@@ -73,6 +73,8 @@ def test_smoke_study_end_to_end(tmp_path, capsys):
     assert set(t) == {"got_sac", "vit_sac", "convnet_sac", "gtrl"}
     for row in results["stages"]["boxplot"]["per_seed_success"].values():
         assert all(0.0 <= v <= 1.0 for v in row)
+    assert "dwa" in results["stages"]["boxplot"]["table"]
+    assert set(results["stages"]["loop"]["results"]) == set(t) | {"dwa"}
     gini = results["stages"]["attention"]["models"]["got_sac"]["gini_per_episode"]
     assert len(gini) == 2 and all(0.0 <= g <= 1.0 for g in gini)
     # a finished study re-runs in seconds: every stage is skipped

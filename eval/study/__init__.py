@@ -68,11 +68,18 @@ def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
         done.append(stage)
     results = {s: read_json(study.out / s / "result.json") for s in STAGE_ORDER
                if (study.out / s / "result.json").is_file()}
-    meta = {"command": " ".join(sys.argv), "commit": _git_commit(), "machine": _machine(),
+    meta = {"command": _command_line(), "commit": _git_commit(), "machine": _machine(),
             "scale": scale, "world": world}
     write_json(study.out / "results.json", {"meta": meta, "stages": results})
     report = report_lib.write_report(study, results, meta)
     return {"done": done, "incomplete": incomplete, "report": str(report)}
+
+
+def _command_line() -> str:
+    """The command as a user would type it (`gtrl study ...` when run through the CLI)."""
+    name = pathlib.Path(sys.argv[0]).name
+    prog = "gtrl" if name in ("gtrl", "cli.py", "__main__.py") and "study" in sys.argv else name
+    return " ".join([prog, *sys.argv[1:]])
 
 
 def _git_commit() -> str:

@@ -76,7 +76,7 @@ def curves_figure(curves_by_method: dict, labels: dict, path, title: str) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from eval.study.figures import save_figure
+    from eval.figures import save_figure
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.4))
     for i, (name, c) in enumerate(curves_by_method.items()):

@@ -1,7 +1,8 @@
 """The three scales of the study: what each stage trains and evaluates, and how much.
 
 - smoke: every stage in minutes on a CPU, for the tests (tiny images and models, a few hundred
-  env steps): it checks the machinery, not the science.
+  env steps): it checks the machinery, not the science. Its generalisation stage evaluates in
+  the training world itself, on the boxplot's set (another world compiles every policy again).
 - demo: the whole study on a 2-core CPU in about half an hour: the demo preset's 32x24 camera
   and small models, 1-3 m goals in the lab, 3 seeds, 10 k env steps per agent.
 - paper: 160x120 RGB x 4 frames, the paper's models and hyper-parameters, 5 seeds x 100 k env
@@ -43,6 +44,8 @@ class StudyScale:
     """Further evaluation seeds of the perturbation stage (paper: 20 x 50)."""
     perturb_episodes: int = 50
     """Episodes per perturbation seed."""
+    perturb_modes: tuple[str, ...] = ("none", "average", "scale")
+    """Perturbations evaluated (the paper's: none, moving average, 10 %)."""
     ablation_heads: tuple[int, ...] = (4, 8, 16)
     """Attention heads of the ablation grid (paper: 4, 8, 16)."""
     ablation_blocks: tuple[int, ...] = (2, 4, 8)
@@ -74,9 +77,10 @@ SCALES = {
         name="smoke", preset="smoke", seeds=2, total_steps=200,
         env=dict(image_width=16, image_height=12, max_steps=30, **NEAR_GOALS),
         demo_episodes=8, pretrain_epochs=3, eval_seeds=2, eval_episodes=4,
-        attention_episodes=2, perturb_seeds=2, perturb_episodes=3, ablation_heads=(1, 2),
+        attention_episodes=2, perturb_seeds=2, perturb_episodes=3,
+        perturb_modes=("none", "scale"), ablation_heads=(1, 2),
         ablation_blocks=(1,), ablation_steps=200, ablation_seeds=2,
-        general_worlds=("office",), general_seeds=1, general_episodes=3, loop_repetitions=2,
+        general_worlds=("lab",), general_seeds=2, general_episodes=4, loop_repetitions=2,
         timing_calls=20),
     "demo": StudyScale(
         name="demo", preset="demo", seeds=3, total_steps=10_240,

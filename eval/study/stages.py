@@ -8,8 +8,8 @@ import time
 import numpy as np
 
 from eval.study import curves as curve_lib
-from eval.study.core import LABELS, METHODS, Study, agents
-from eval.study.figures import boxplot
+from eval.study.core import LABELS, METHODS, Study, agents, read_json, write_json
+from eval.figures import boxplot
 
 # The paper's numbers, beside which the study reports its own.
 PAPER = {
@@ -30,9 +30,14 @@ def _per_seed(results: list[dict], key: str = "success") -> list[float]:
 
 
 def _summary_row(results: list[dict]) -> dict:
-    """Mean over agents of the protocol's summary (success ... time of successful episodes)."""
+    """Mean over agents of the protocol's summary (success ... time of successful episodes;
+    NaN where no agent had a success)."""
     keys = ("success", "collision", "timeout", "return", "path_length", "time_s")
-    return {k: float(np.nanmean([res["summary"][k]["mean"] for res in results])) for k in keys}
+    row = {}
+    for k in keys:
+        v = np.array([res["summary"][k]["mean"] for res in results], float)
+        row[k] = float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else math.nan
+    return row
 
 
 # ---- 1. methods ---------------------------------------------------------------------------
@@ -63,27 +68,43 @@ def methods(study: Study) -> dict:
 
 def _evaluate_methods(study: Study, world: str, seeds: int, episodes: int, d,
                       planner: bool = True) -> dict:
-    """Every final policy (the four methods' agents, CIL, the expert, the planner when the
-    project has one) on `world`'s fixed evaluation set: {name: [result per agent]}."""
+    """Every final policy (the four methods' agents, CIL, the expert, the planner when asked)
+    on `world`'s fixed evaluation set: {name: [result per agent]}. Each one's result is kept
+    in d/eval_<name>_<world>.json, so a stopped stage re-uses what it finished."""
     from envs import make_env
     from envs.expert import Expert
     from eval.evaluate import evaluate_expert, evaluate_imitation, evaluate_run
     from gtrl_common import dataclass_flags
 
+    def kept(name, compute):
+        path = d / f"eval_{name}_{_tag(world)}.json"
+        if path.is_file():
+            try:
+                return read_json(path)["agents"]
+            except (OSError, ValueError, KeyError):
+                pass                    # unreadable: evaluate again
+        results = compute(path)
+        write_json(path, {"world": world, "seeds": seeds, "episodes": episodes, "agents": results})
+        return results
+
     out = {}
     for name in METHODS:
-        res = evaluate_run(study.method_run(name), None, world, seeds, episodes, "all",
-                           d / f"eval_{name}_{_tag(world)}.json")
-        out[name] = res["results"]
+        out[name] = kept(name, lambda path: evaluate_run(study.method_run(name), None, world, seeds,
+                                                         episodes, "all", path)["results"])
     cfg = study.base_config()
-    cil_model = dataclass_flags.replace(study.method_config("convnet_sac").model, encoder="convnet")
-    cil = study.pretrained("cil", "cil", cil_model)
     jit = study.jit_options
-    out["cil"] = [evaluate_imitation(cil, world, cfg.env, seeds, episodes, jit_options=jit)]
+
+    def cil(_):
+        model = dataclass_flags.replace(study.method_config("convnet_sac").model, encoder="convnet")
+        path = study.pretrained("cil", "cil", model)
+        return [evaluate_imitation(path, world, cfg.env, seeds, episodes, jit_options=jit)]
+
+    out["cil"] = kept("cil", cil)
     env = make_env(world, cfg.env)
-    out["expert"] = [evaluate_expert(env, Expert(env), world, seeds, episodes, jit_options=jit)]
+    out["expert"] = kept("expert", lambda _: [evaluate_expert(env, Expert(env), world, seeds,
+                                                            episodes, jit_options=jit)])
     if planner:
-        out["dwa"] = [_planner_result(env, world, seeds, episodes, jit)]
+        out["dwa"] = kept("dwa", lambda _: [_planner_result(env, world, seeds, episodes, jit)])
     return out
 
 
@@ -212,7 +233,7 @@ def perturbation(study: Study) -> dict:
     env = make_env(study.world, cfg.env)
     res = perturbation_study(env, cfg.model, cfg.image_shape, params, study.world,
                              study.scale.perturb_seeds, study.scale.perturb_episodes,
-                             jit_options=study.jit_options)
+                             modes=study.scale.perturb_modes, jit_options=study.jit_options)
     perturbation_boxplot(res, study.stage_dir("perturbation") / "perturbation_boxplot.png")
     return {**res, "paper": {"scale_success": PAPER["perturb_scale_success"]}}
 
@@ -323,8 +344,9 @@ def generalisation(study: Study) -> dict:
 # ---- 8. loop ------------------------------------------------------------------------------
 
 def loop(study: Study) -> dict:
-    """The four-goal loop in the office (the paper's real-robot table), per method: distance,
-    time, success within a minute and engagements per goal (eval/loop_navigation.py)."""
+    """The four-goal loop in the office (the paper's real-robot table), per method and for the
+    DWA planner: distance, time, success within a minute and engagements per goal
+    (eval/loop_navigation.py)."""
     import jax
 
     from envs import make_env
@@ -333,19 +355,29 @@ def loop(study: Study) -> dict:
 
     world = "office"
     route = ln.LOOP_ROUTES[world]
-    summaries, records = {}, {}
+    summaries, records, runners = {}, {}, {}
     paths, env0 = None, None
+    keys = jax.random.split(jax.random.PRNGKey(2024), study.scale.loop_repetitions)
     for name in METHODS:
         params, cfg = agents(study.method_run(name))[0]
         env = make_env(world, cfg.env)
         if paths is None:          # the same env config for every method: one expert path
-            paths, env0 = ln.expert_paths(env, route), env
+            paths, env0 = ln.expert_paths(env, route, jit_options=study.jit_options), env
         nets = make_networks(cfg.model, cfg.image_shape)
-        policy = ln.obs_policy(lambda obs, p=params, n=nets: n.deterministic_action(p, obs))
-        keys = jax.random.split(jax.random.PRNGKey(2024), study.scale.loop_repetitions)
-        run = jax.jit(lambda k, e=env, pol=policy: ln.run_loop(e, pol, route, k, put_back=paths))
-        records[name] = jax.tree_util.tree_map(np.asarray, run(keys))
+        arch = (cfg.env, nets.config, nets.image_shape)     # GoT-SAC and GTRL share a program
+        if arch not in runners:
+            def run(p, k, e=env, n=nets):
+                policy = ln.obs_policy(lambda obs: n.deterministic_action(p, obs))
+                return ln.run_loop(e, policy, route, k, put_back=paths)
+            runners[arch] = jax.jit(run, **study.jit_options)
+        records[name] = jax.tree_util.tree_map(np.asarray, runners[arch](params, keys))
         summaries[name] = ln.summarise_legs(records[name], env.dt)
+    # the classical baseline on the same loop, from the same jittered starts
+    from envs.planner import DWAPlanner
+    dwa = ln.planner_policy(DWAPlanner(env0))
+    run = jax.jit(lambda k: ln.run_loop(env0, dwa, route, k, put_back=paths), **study.jit_options)
+    records["dwa"] = jax.tree_util.tree_map(np.asarray, run(keys))
+    summaries["dwa"] = ln.summarise_legs(records["dwa"], env0.dt)
     ln.loop_figure(env0.world, records, study.stage_dir("loop") / "loop_trajectories.png")
     return {"world": world, "route": {"start": list(route.start), "goals": [list(g) for g in route.goals]},
             "repetitions": study.scale.loop_repetitions,

@@ -1,4 +1,4 @@
-"""Figure helpers of the study: atomic PNG writes and the paper's boxplot style."""
+"""Figure helpers of the evaluation: atomic PNG writes and the paper's success boxplot style."""
 from __future__ import annotations
 
 import io
