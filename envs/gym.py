@@ -143,6 +143,17 @@ def _newest_frame(image: np.ndarray, channels: int) -> np.ndarray:
     return np.repeat(frame, 3, axis=-1) if channels == 1 else frame
 
 
+def _render_frames(gym_env):
+    """The newest camera frame(s) of a NavGymEnv / NavVectorEnv for render() (None without a
+    render_mode, with gymnasium's warning); ResetNeeded before the first reset."""
+    if gym_env.render_mode is None:
+        gymnasium.logger.warn("render() called without a render_mode; use render_mode='rgb_array'")
+        return None
+    if gym_env.state is None:
+        raise ResetNeeded("call reset() before render()")
+    return _newest_frame(np.asarray(gym_env.state.obs["image"]), gym_env.env.config.channels)
+
+
 def _parse_options(options: dict | None, env: NavEnv, batch: int | None = None):
     """(pose, goal) float32 arrays from reset options, or None for a random episode.
 
@@ -258,12 +269,7 @@ class NavGymEnv(gymnasium.Env):
 
     def render(self):
         """The newest camera frame, uint8 (H, W, 3), for render_mode="rgb_array" (None otherwise)."""
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called without a render_mode; use render_mode='rgb_array'")
-            return None
-        if self.state is None:
-            raise ResetNeeded("call reset() before render()")
-        return _newest_frame(np.asarray(self.state.obs["image"]), self.env.config.channels)
+        return _render_frames(self)
 
     def close(self):
         """Drop the episode state (the shared compiled functions stay cached for other instances)."""
@@ -406,13 +412,8 @@ class NavVectorEnv(VectorEnv):
 
     def render(self):
         """The newest camera frame of every env: a tuple of uint8 (H, W, 3), for render_mode="rgb_array"."""
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called without a render_mode; use render_mode='rgb_array'")
-            return None
-        if self.state is None:
-            raise ResetNeeded("call reset() before render()")
-        frames = _newest_frame(np.asarray(self.state.obs["image"]), self.env.config.channels)
-        return tuple(frames)
+        frames = _render_frames(self)
+        return None if frames is None else tuple(frames)
 
     def close_extras(self, **kwargs):
         """Drop the batched state (the compiled functions stay cached)."""

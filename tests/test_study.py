@@ -81,3 +81,25 @@ def test_smoke_study_end_to_end(tmp_path, capsys):
     assert cli.main(["study", "--scale", "smoke", "--out", str(out), "--no-progress"]) == 0
     assert capsys.readouterr().out.count("done already") == len(stages)
     assert np.isfinite(results["stages"]["complexity"]["models"]["got_sac"]["inference_ms_numpy"])
+
+
+def test_a_folder_from_before_a_new_scale_field_still_opens(tmp_path):
+    """A study folder written before a StudyScale field existed holds the same study when the
+    new field is at its default; at another value it is another study."""
+    import dataclasses
+    import pathlib
+
+    from eval.study.core import Study
+    from eval.study.scales import scale
+    from gtrl_common.errors import GTRLError
+
+    demo = scale("demo")
+    study = Study(pathlib.Path(tmp_path / "s"), demo)
+    study.open()
+    saved = json.loads((tmp_path / "s" / "study.json").read_text())
+    del saved["sizes"]["planner"]                         # as an older version wrote it
+    (tmp_path / "s" / "study.json").write_text(json.dumps(saved))
+    study.open()
+    other = Study(pathlib.Path(tmp_path / "s"), dataclasses.replace(demo, planner={"memory_scans": 0}))
+    with pytest.raises(GTRLError, match="holds another study"):
+        other.open()

@@ -51,6 +51,11 @@ class Study:
             except (OSError, ValueError) as e:
                 raise GTRLError(f"{path} is unreadable ({e}); choose a new study folder") from None
             mine = json.loads(json.dumps(self.settings()))
+            # a field added to StudyScale since the folder was made counts at its default
+            defaults = json.loads(json.dumps(_field_defaults(type(self.scale))))
+            if isinstance(saved.get("sizes"), dict):
+                saved["sizes"] = {**{k: v for k, v in defaults.items() if k not in saved["sizes"]},
+                                  **saved["sizes"]}
             if saved != mine:
                 diff = [k for k in mine if saved.get(k) != mine[k]]
                 raise GTRLError(f"{self.out} holds another study ({', '.join(diff)} differ: "
@@ -88,6 +93,11 @@ class Study:
         """jax.jit options of the study's evaluations: the preset's fast compile (smoke)."""
         from train.loop import fast_compile_options
         return fast_compile_options(self.base_config().fast_compile)
+
+    def planner(self, env):
+        """The DWA baseline (envs/planner.py) with the scale's PlannerConfig overrides."""
+        from envs.planner import DWAPlanner, PlannerConfig
+        return DWAPlanner(env, PlannerConfig(**self.scale.planner))
 
     # ---- data and runs -------------------------------------------------------------------
     def demos(self):
@@ -149,6 +159,17 @@ class Study:
         cfg = self.method_config(name)
         init = self.pretrained("got", "got", cfg.model) if name == "gtrl" else None
         return self.trained(name, cfg, init)
+
+
+def _field_defaults(cls) -> dict:
+    """{field: default} of a dataclass's fields that have one."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return out
 
 
 def agents(run_dir) -> list[tuple[dict, object]]:

@@ -109,11 +109,11 @@ def blocks(results: dict, meta: dict, scale) -> list:
         r = results["generalisation"]
         lab = results.get("boxplot", {}).get("table", {})
         worlds = list(r["table"])
-        names = list(next(iter(r["table"].values())))
+        names = list(dict.fromkeys(n for t in r["table"].values() for n in t))   # all, in order
         b += [("h", "7. Generalisation (trained in the lab, unchanged)"),
               ("table", ["policy", f"{r['trained_in']} (boxplot set)", *worlds],
                [[LABELS.get(n, n), _f(lab.get(n, {}).get("success")),
-                 *[_f(r["table"][w][n]["success"]) for w in worlds]] for n in names]),
+                 *[_f(r["table"][w].get(n, {}).get("success")) for w in worlds]] for n in names]),
               ("p", f"Success rates; {r['seeds']} seeds x {r['episodes']} episodes per world.")]
     if "loop" in results:
         r = results["loop"]

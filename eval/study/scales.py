@@ -65,6 +65,8 @@ class StudyScale:
     """Repetitions of the four-goal loop (paper: a real-robot loop)."""
     timing_calls: int = 200
     """Calls timed per inference measurement of the complexity stage."""
+    planner: dict = dataclasses.field(default_factory=dict)
+    """PlannerConfig overrides of the DWA baseline (none: the documented defaults)."""
 
 
 _TINY = dict(grid=(4, 4), dim=8, blocks=1, heads=1, head_dim=8, mlp_dim=16,
@@ -81,7 +83,11 @@ SCALES = {
         perturb_modes=("none", "scale"), ablation_heads=(1, 2),
         ablation_blocks=(1,), ablation_steps=200, ablation_seeds=2,
         general_worlds=("lab",), general_seeds=2, general_episodes=4, loop_repetitions=2,
-        timing_calls=20),
+        timing_calls=20,
+        # a smaller planner program (straight-line goal metric, no scan memory, fewer beams and
+        # arcs): the smoke study checks the plumbing; tests/test_planner.py the default planner
+        planner=dict(goal_metric="euclidean", memory_scans=0, laser_beams=90, v_samples=3,
+                     omega_samples=5)),
     "demo": StudyScale(
         name="demo", preset="demo", seeds=3, total_steps=10_240,
         env=dict(image_width=32, image_height=24, max_steps=60, **NEAR_GOALS),

@@ -104,16 +104,15 @@ def _evaluate_methods(study: Study, world: str, seeds: int, episodes: int, d,
     out["expert"] = kept("expert", lambda _: [evaluate_expert(env, Expert(env), world, seeds,
                                                             episodes, jit_options=jit)])
     if planner:
-        out["dwa"] = kept("dwa", lambda _: [_planner_result(env, world, seeds, episodes, jit)])
+        out["dwa"] = kept("dwa", lambda _: [_planner_result(study, env, world, seeds, episodes)])
     return out
 
 
-def _planner_result(env, world, seeds, episodes, jit_options):
+def _planner_result(study: Study, env, world, seeds, episodes):
     """The classical planner baseline (DWA on a local costmap) on the same set."""
-    from envs.planner import DWAPlanner
     from eval.planner_eval import evaluate_planner
-    return evaluate_planner(env, DWAPlanner(env), world, seeds, episodes,
-                            jit_options=jit_options)
+    return evaluate_planner(env, study.planner(env), world, seeds, episodes,
+                            jit_options=study.jit_options)
 
 
 def _tag(world: str) -> str:
@@ -333,9 +332,9 @@ def generalisation(study: Study) -> dict:
     s = study.scale
     d = study.stage_dir("generalisation")
     table = {}
-    for world in s.general_worlds:     # the learned policies and the expert (the planner is
+    for world in s.general_worlds:     # the planner in the paper's unseen office only (it is
         evaluated = _evaluate_methods(study, world, s.general_seeds, s.general_episodes, d,
-                                      planner=False)   # not trained anywhere)
+                                      planner=world == "office")   # not trained anywhere)
         table[world] = {k: _summary_row(v) for k, v in evaluated.items()}
     return {"trained_in": study.world, "seeds": s.general_seeds, "episodes": s.general_episodes,
             "table": table}
@@ -373,8 +372,7 @@ def loop(study: Study) -> dict:
         records[name] = jax.tree_util.tree_map(np.asarray, runners[arch](params, keys))
         summaries[name] = ln.summarise_legs(records[name], env.dt)
     # the classical baseline on the same loop, from the same jittered starts
-    from envs.planner import DWAPlanner
-    dwa = ln.planner_policy(DWAPlanner(env0))
+    dwa = ln.planner_policy(study.planner(env0))
     run = jax.jit(lambda k: ln.run_loop(env0, dwa, route, k, put_back=paths), **study.jit_options)
     records["dwa"] = jax.tree_util.tree_map(np.asarray, run(keys))
     summaries["dwa"] = ln.summarise_legs(records["dwa"], env0.dt)
