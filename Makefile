@@ -17,7 +17,7 @@ venv: $(STAMP)
 # Test files run in parallel, one worker per core (at most 4); a file's tests stay on one
 # worker so that module fixtures are built once. TEST_WORKERS=0 runs in this process.
 TEST_WORKERS ?= auto
-PYTEST := JAX_PLATFORMS=cpu $(BIN)/python -m pytest -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile
+PYTEST := JAX_PLATFORMS=cpu $(BIN)/python -m pytest -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile --no-loadscope-reorder
 
 test: $(STAMP)
 	$(PYTEST) --durations=15

@@ -24,7 +24,8 @@ from train import compile_cache  # noqa: E402
 
 compile_cache.enable()
 
-# The longest files start first, so that with pytest-xdist (make test) they do not end alone.
+# The longest files start first (make test keeps this order: --no-loadscope-reorder), so that
+# with pytest-xdist they do not end alone.
 LONG_FIRST = ("test_study.py", "test_planner.py", "test_train.py", "test_run_folders.py",
               "test_readme.py", "test_loop_navigation.py", "test_export.py", "test_pretrain.py")
 

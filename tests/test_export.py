@@ -204,8 +204,9 @@ def test_gtrl_export_of_a_run_matches_its_jax_twin_on_env_observations(smoke_run
     env = make_env(cfg.world, cfg.env)
     assert policy.meta["v_max"] == cfg.env.v_max and "agent 1" in policy.meta["source"]
     keys = jax.random.split(jax.random.PRNGKey(7), 4)
-    states = [env.reset(k) for k in keys]
-    states.append(env.step(states[0], np.array([0.5, -0.3], np.float32)))
+    reset, step = jax.jit(env.reset), jax.jit(env.step)      # eagerly each call costs ~10 s
+    states = [reset(k) for k in keys]
+    states.append(step(states[0], np.array([0.5, -0.3], np.float32)))
     differs = False
     for st in states:
         image, goal = np.asarray(st.obs["image"]), np.asarray(st.obs["goal"])

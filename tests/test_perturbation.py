@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from eval import protocol
-from eval.perturbation import (offset_evaluation_keys, perturbation_boxplot, perturbation_for,
-                               perturbation_study)
+from eval.perturbation import offset_evaluation_keys, perturbation_for
 from gtrl_common.errors import GTRLError
 from gtrl_jax.attention_perturbation import AttentionPerturbation, perturb_attention
 from gtrl_jax.networks import make_networks
@@ -20,7 +19,6 @@ from model_spec import spec
 TINY = dict(image_height=12, image_width=16, grid=(3, 4), channels=3, frames=2, dim=8, blocks=2,
             heads=2, head_dim=4, mlp_dim=16, goal_embed_dim=4, conv_channels=(4, 8),
             conv_kernel=3, actor_hidden=(16,), critic_hidden=(16, 8))
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def random_obs(s, batch, seed):
@@ -175,29 +173,5 @@ def test_offset_keys_continue_the_protocol_seeds():
         perturbation_for("zero")
 
 
-@pytest.mark.slow
-def test_perturbation_study_smoke(smoke_run_dir, tmp_path):
-    from envs import make_env
-    from train.loop import fast_compile_options
-    from train.policies import load_agent
-
-    params, cfg, _ = load_agent(smoke_run_dir["dir"], None, 0)
-    env = make_env(cfg.world, cfg.env)
-    # Two asked modes (one compile each, plus top1_scale if the threshold is never reached).
-    res = perturbation_study(env, cfg.model, cfg.image_shape, params, cfg.world, num_seeds=1,
-                             episodes=3, modes=("none", "scale"),
-                             jit_options=fast_compile_options(True))
-    assert res["seeds"] == [20] and res["episodes_per_seed"] == 3
-    stats = res["attention"]
-    assert stats["frames"] >= 3 and 0 < stats["max_weight"] <= 1
-    assert 0 <= stats["fraction_above"] <= 1
-    assert res["threshold_never_reached"] == (stats["rows_above"] == 0)
-    want = ["none", "scale"] + (["top1_scale"] if res["threshold_never_reached"] else [])
-    assert list(res["modes"]) == want
-    for mode, r in res["modes"].items():
-        assert [row["seed"] for row in r["per_seed"]] == [20]
-        assert 0 <= r["summary"]["success"]["mean"] <= 1
-        if res["threshold_never_reached"] and mode == "scale":
-            assert r["same_outcomes_as_none"]
-    path = perturbation_boxplot(res, tmp_path / "perturbation.png")
-    assert path.read_bytes()[:8] == PNG_SIGNATURE
+# perturbation_study and perturbation_boxplot end to end: tests/test_study.py's smoke study
+# (its perturbation stage) checks the seeds, the attention statistics, the modes and the figure.

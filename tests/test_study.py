@@ -75,6 +75,17 @@ def test_smoke_study_end_to_end(tmp_path, capsys):
         assert all(0.0 <= v <= 1.0 for v in row)
     assert "dwa" in results["stages"]["boxplot"]["table"]
     assert set(results["stages"]["loop"]["results"]) == set(t) | {"dwa"}
+    pert = results["stages"]["perturbation"]             # 2 seeds x 3 episodes from seed 20
+    assert pert["seeds"] == [20, 21] and pert["episodes_per_seed"] == 3
+    stats = pert["attention"]
+    assert stats["frames"] >= 3 and 0 < stats["max_weight"] <= 1 and 0 <= stats["fraction_above"] <= 1
+    assert pert["threshold_never_reached"] == (stats["rows_above"] == 0)
+    assert list(pert["modes"]) == ["none", "scale"] + (["top1_scale"] if pert["threshold_never_reached"] else [])
+    for mode, r in pert["modes"].items():
+        assert [row["seed"] for row in r["per_seed"]] == [20, 21]
+        assert 0 <= r["summary"]["success"]["mean"] <= 1
+        if pert["threshold_never_reached"] and mode == "scale":   # nothing above: same decisions
+            assert r["same_outcomes_as_none"]
     gini = results["stages"]["attention"]["models"]["got_sac"]["gini_per_episode"]
     assert len(gini) == 2 and all(0.0 <= g <= 1.0 for g in gini)
     # a finished study re-runs in seconds: every stage is skipped
