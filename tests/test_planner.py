@@ -181,12 +181,14 @@ def test_bad_config_is_a_clear_error(env):
 
 
 # ---------------------------------------------------------------------------------- DWA
+@pytest.mark.slow                        # compiles the whole planner step (~30 s)
 def test_dwa_drives_to_an_open_goal(env, planner, step):
     state, path = _drive(env, planner, step, [-3.5, -1.0, 0.0], [-1.2, 3.0], 60)
     assert float(state.info["success"]) == 1.0 and float(state.info["collision"]) == 0.0
     assert len(path) < 35                      # 4.1 m to the goal circle at <= 1 m/s: >= 21 steps
 
 
+@pytest.mark.slow                        # compiles the whole planner step (~30 s)
 def test_dwa_goes_around_a_wall_between_robot_and_goal(env, planner, step):
     state, path = _drive(env, planner, step, [-2.0, 0.2, 0.0], [2.0, 0.2], 150)
     assert float(state.info["success"]) == 1.0 and float(state.info["collision"]) == 0.0
@@ -213,6 +215,7 @@ def test_action_is_the_normalised_inverse_of_env_command(env, planner):
 
 
 # ---------------------------------------------------------------------------------- recovery
+@pytest.mark.slow                        # compiles the whole planner step (~30 s)
 def test_recovery_turns_in_place_when_boxed_in(env):
     """In the pocket (0.3 m clearance ahead and aside) every forward arc and every turn of the
     horizon (>= 0.5 rad/s for 1.6 s: the corners sweep 0.36 m) breaks the 0.2 m margin, so
@@ -237,6 +240,7 @@ def test_recovery_turns_in_place_when_boxed_in(env):
 
 
 # ---------------------------------------------------------------------------------- vmap
+@pytest.mark.slow                        # compiles the whole planner step (~30 s)
 def test_vmap_over_two_envs_matches_one_by_one(env, planner):
     poses = jnp.array([[-3.5, -1.0, 0.0], [-2.0, 0.2, 0.5]])
     goals = jnp.array([[-1.2, 3.0], [2.0, 0.2]])
