@@ -224,12 +224,6 @@ class LocalMap(NamedTuple):
     cost: Any            # (N, N) move_base inflation cost: 254 lethal, 253 inscribed, decaying, 0
 
 
-def jnp_where_lethal(occupied, cost):
-    """LETHAL where a cell is marked, the inflation cost elsewhere."""
-    jax, jnp = _jax()
-    return jnp.where(occupied, LETHAL, cost).astype(jnp.float32)
-
-
 class DWAPlanner:
     """Laser + rolling local costmap + DWA + in-place recovery for one NavEnv (module docstring)."""
 
@@ -406,9 +400,10 @@ class DWAPlanner:
 
     def local_map(self, points, valid) -> LocalMap:
         """The rolling local costmap of robot-frame end points (P, 2) with a validity mask."""
+        _, jnp = _jax()
         occ, held = self.marks(points, valid)
         dist, near = self.nearest(occ, held)
-        cost = jnp_where_lethal(occ, self.inflation_cost(dist))
+        cost = jnp.where(occ, LETHAL, self.inflation_cost(dist)).astype(jnp.float32)
         return LocalMap(occupied=occ, nearest=near, distance=dist, cost=cost)
 
     def costmap(self, points, valid) -> dict:
@@ -583,8 +578,6 @@ class DWAPlanner:
     def command(self, pose, goal_xy, pstate: PlannerState, key):
         """((v, omega), new PlannerState, info) for one env at odometry pose (x, y, yaw) and goal."""
         jax, jnp = _jax()
-        from envs.reward import wrap_angle
-
         cfg, ec = self.cfg, self.env.config
         pose = jnp.asarray(pose, jnp.float32)
         goal_xy = jnp.asarray(goal_xy, jnp.float32)
@@ -595,7 +588,6 @@ class DWAPlanner:
                                         pose[1] + s * p[..., 0] + c * p[..., 1]], -1)
         # the robot-relative goal (distance, bearing), as odometry gives it
         goal_rel = to_robot(goal_xy)
-        d0 = jnp.linalg.norm(goal_rel)
         bearing = jnp.arctan2(goal_rel[1], goal_rel[0])
 
         ranges, valid = self.scan(pose, key)

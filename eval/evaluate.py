@@ -10,8 +10,6 @@ from __future__ import annotations
 import pathlib
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from eval import protocol
 from gtrl_common.errors import GTRLError
@@ -87,14 +85,6 @@ def evaluate_expert(env, expert, world: str, num_seeds: int = 20, episodes: int 
     from envs.expert import rollout
 
     keys = protocol.evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
-    n = keys.shape[0]
-    batch = max(1, min(batch, n))
-    pad = -n % batch
-    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, axis=0)]) if pad else keys
     run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps), **(jit_options or {}))
-    parts = [jax.tree_util.tree_map(np.asarray, run(keys[i:i + batch]))
-             for i in range(0, keys.shape[0], batch)]
-    out = {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
-    rows = protocol.summarise(out, num_seeds, episodes, env.config.dt)
-    return {"world": world, "num_seeds": num_seeds, "episodes_per_seed": episodes,
-            "per_seed": rows, "summary": protocol.aggregate(rows)}
+    out = protocol.run_in_batches(run, keys, batch)
+    return protocol.result(out, world, num_seeds, episodes, env.config.dt)

@@ -25,30 +25,23 @@ def evaluate_planner(env, planner, world: str, num_seeds: int = 20, episodes: in
     from envs.planner import rollout
 
     keys = protocol.evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
-    n = keys.shape[0]
-    batch = max(1, min(batch, n))
-    pad = -n % batch
-    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, axis=0)]) if pad else keys
     max_steps = env.config.max_steps
-    record = keep_paths > 0
-    run = jax.jit(lambda k: rollout(env, planner, k, max_steps, record_poses=record),
-                  **(jit_options or {}))
-    parts, paths = [], []
-    for i in range(0, keys.shape[0], batch):
-        part = jax.tree_util.tree_map(np.asarray, run(keys[i:i + batch]))
-        if record:
-            pose, _ = part.pop("pose"), part.pop("active")
-            for e in range(min(pose.shape[1], keep_paths - len(paths))):
-                # the pose before each step, then the frozen final one (a finished env keeps it)
-                paths.append(np.round(pose[:part["steps"][e] + 1, e], 3).tolist())
-        parts.append(part)
-    out = {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
-    rows = protocol.summarise(out, num_seeds, episodes, env.config.dt)
-    return {"world": world, "num_seeds": num_seeds, "episodes_per_seed": episodes,
-            "per_seed": rows, "summary": protocol.aggregate(rows),
-            "unfinished_episodes": int(out["unfinished"].sum()),
-            "start_pose": out["start_pose"].tolist(), "goal_xy": out["goal_xy"].tolist(),
-            "outcome": out["outcome"].tolist(), **({"paths": paths} if record else {})}
+
+    def run(k):
+        out = rollout(env, planner, k, max_steps, record_poses=keep_paths > 0)
+        if keep_paths > 0:                       # poses episode-first, as every other array
+            out["pose"] = jnp.swapaxes(out["pose"], 0, 1)
+            del out["active"]
+        return out
+
+    out = protocol.run_in_batches(jax.jit(run, **(jit_options or {})), keys, batch)
+    res = {**protocol.result(out, world, num_seeds, episodes, env.config.dt),
+           "outcome": out["outcome"].tolist()}
+    if keep_paths > 0:
+        # the pose before each step, then the frozen final one (a finished env keeps it)
+        res["paths"] = [np.round(out["pose"][e, :out["steps"][e] + 1], 3).tolist()
+                        for e in range(min(keep_paths, keys.shape[0]))]
+    return res
 
 
 OUTCOME_COLOURS = {1: "tab:green", 2: "tab:red", 3: "tab:orange", 0: "tab:gray"}

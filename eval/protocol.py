@@ -93,12 +93,29 @@ def evaluate(env, nets, params, world: str, max_steps: int, dt: float, num_seeds
     """The protocol for one policy (`params` of one agent). Returns a JSON-ready dict."""
     keys = evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
     out = _runner(env, nets, max_steps, jit_options)(params, keys)
-    out = jax.tree_util.tree_map(np.asarray, out)
+    return result(jax.tree_util.tree_map(np.asarray, out), world, num_seeds, episodes, dt)
+
+
+def result(out: dict, world: str, num_seeds: int, episodes: int, dt: float) -> dict:
+    """The protocol's JSON-ready result from per-episode numpy arrays of the fixed set."""
     rows = summarise(out, num_seeds, episodes, dt)
     return {"world": world, "num_seeds": num_seeds, "episodes_per_seed": episodes,
             "per_seed": rows, "summary": aggregate(rows),
             "unfinished_episodes": int(out["unfinished"].sum()),
             "start_pose": out["start_pose"].tolist(), "goal_xy": out["goal_xy"].tolist()}
+
+
+def run_in_batches(run, keys, batch: int) -> dict:
+    """Per-episode numpy results of `run((B, 2) keys)` over (N, 2) keys, `batch` episodes a
+    call (episode axis first). The last call is padded with the first key, so one compilation
+    serves all; the result is trimmed back to N."""
+    n = keys.shape[0]
+    batch = max(1, min(batch, n))
+    pad = -n % batch
+    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, axis=0)]) if pad else keys
+    parts = [jax.tree_util.tree_map(np.asarray, run(keys[i:i + batch]))
+             for i in range(0, keys.shape[0], batch)]
+    return {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
 
 
 def aggregate(rows: list[dict]) -> dict:
