@@ -34,7 +34,8 @@ step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $STAGE/NAM
   timeout "$cap" "$@" > "$STAGE/$name.log" 2> "$STAGE/$name.err"
   echo "[$name] exit $? after $((SECONDS - t0)) s" | tee -a "$OUT/summary.txt"
   tail -n 25 "$STAGE/$name.log" | tee -a "$OUT/summary.txt"
-  tar -czf "$OUT/gpu_all.tar.gz" -C "$STAGE" .
+  # checkpoints (replay included) and demonstrations are GBs at paper scale: results only
+  tar --exclude=checkpoints --exclude=demos -czf "$OUT/gpu_all.tar.gz" -C "$STAGE" .
 }
 
 # Steps run in the order $STEPS names them.

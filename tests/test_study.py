@@ -114,3 +114,34 @@ def test_a_folder_from_before_a_new_scale_field_still_opens(tmp_path):
     other = Study(pathlib.Path(tmp_path / "s"), dataclasses.replace(demo, planner={"memory_scans": 0}))
     with pytest.raises(GTRLError, match="holds another study"):
         other.open()
+
+
+def test_set_changes_the_scale_sizes_and_names_bad_settings(tmp_path, capsys):
+    """`--set` overrides of a scale: dict fields merge one key, tuples accept lists, a wrong
+    name or type is one line (before any folder exists), and the report names every change."""
+    from eval.study.report import blocks
+    from eval.study.scales import overrides_of, scale
+    from gtrl_common.errors import GTRLError
+
+    sc = scale("paper", {"total_steps": 20000, "env.max_steps": 150, "train.checkpoint_every": 20,
+                         "ablation_heads": [2, 4], "perturb_modes": "none"})
+    assert sc.total_steps == 20000 and sc.env == {"max_steps": 150}
+    assert sc.ablation_heads == (2, 4) and sc.perturb_modes == ("none",)
+    assert scale("demo", {"env.max_steps": 80}).env["goal_max_distance"] == 3.0   # merged
+    assert overrides_of(scale("paper")) == {}
+    assert set(overrides_of(sc)) == {"total_steps", "env", "train", "ablation_heads", "perturb_modes"}
+    for bad, match in [({"nope": 1}, "unknown study setting 'nope'"), ({"name": "x"}, "unknown"),
+                       ({"seeds": "many"}, "expected int"), ({"total_steps": 1.5}, "expected int")]:
+        with pytest.raises(GTRLError, match=match):
+            scale("paper", bad)
+    for argv, match in [(["--set", "total_steps"], "FIELD=VALUE"),
+                        (["--set", "train.nope=1"], "nope"), (["--set", "seeds=x"], "expected int")]:
+        assert cli.main(["study", "--scale", "smoke", "--out", str(tmp_path / "s"), *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and match in err, err
+        assert not (tmp_path / "s").exists()
+    meta = {"scale": "paper", "world": "lab", "command": "gtrl study", "commit": "x",
+            "machine": {"device": "gpu", "cpu_count": 16, "cpu": "x86", "jax": "0.11"},
+            "overrides": {"total_steps": 20000}}
+    text = " ".join(str(x) for blk in blocks({}, meta, sc) for x in blk[1:])
+    assert "changed sizes" in text and "total_steps = 20000" in text

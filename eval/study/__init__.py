@@ -29,19 +29,22 @@ STAGE_ORDER = ("methods", "boxplot", "attention", "perturbation", "complexity", 
 
 
 def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
-              budget_minutes: float | None = None, progress: bool = True, log=print) -> dict:
+              budget_minutes: float | None = None, progress: bool = True, log=print,
+              overrides: dict | None = None) -> dict:
     """Run (or continue) the study; returns {"done": [...], "incomplete": stage or None,
-    "report": path}. GTRLError for bad input (unknown stage/scale, another study's folder)."""
+    "report": path}. `overrides` change the scale's sizes ({"total_steps": 20000}; the report
+    names them). GTRLError for bad input (unknown stage/scale/setting, another study's folder)."""
     from eval.study import report as report_lib
     from eval.study.core import StageIncomplete, Study, read_json, write_json
-    from eval.study.scales import scale as get_scale
+    from eval.study.scales import overrides_of, scale as get_scale
     from eval.study.stages import STAGES
 
     unknown = sorted(set(stages) - set(STAGES)) + sorted(set(force) - set(STAGES))
     if unknown:
         raise GTRLError(f"unknown stage(s) {unknown}; the stages are {list(STAGE_ORDER)}")
     deadline = None if budget_minutes is None else time.monotonic() + 60 * budget_minutes
-    study = Study(pathlib.Path(out), get_scale(scale), world, progress, deadline)
+    study = Study(pathlib.Path(out), get_scale(scale, overrides), world, progress, deadline)
+    study.base_config()                 # a bad --set names its field before the folder is made
     study.open()
     done, incomplete = [], None
     for stage in [s for s in STAGE_ORDER if s in stages]:
@@ -69,7 +72,7 @@ def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
     results = {s: read_json(study.out / s / "result.json") for s in STAGE_ORDER
                if (study.out / s / "result.json").is_file()}
     meta = {"command": _command_line(), "commit": _git_commit(), "machine": _machine(),
-            "scale": scale, "world": world}
+            "scale": scale, "world": world, "overrides": overrides_of(study.scale)}
     write_json(study.out / "results.json", {"meta": meta, "stages": results})
     report = report_lib.write_report(study, results, meta)
     return {"done": done, "incomplete": incomplete, "report": str(report)}

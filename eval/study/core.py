@@ -77,8 +77,9 @@ class Study:
         """The scale's TrainConfig in the study's world (the GoT-SAC method's)."""
         from train import train_config as tc
         fields = {"world": self.world, "seeds": self.scale.seeds,
-                  "total_steps": self.scale.total_steps, "progress": self.progress, **train}
-        return tc.build(tc.preset(self.scale.preset), fields, self.scale.env)
+                  "total_steps": self.scale.total_steps, "progress": self.progress,
+                  **self.scale.train, **train}
+        return tc.build(tc.preset(self.scale.preset), fields, self.scale.env, self.scale.model)
 
     def method_config(self, name: str, **model):
         from gtrl_common import dataclass_flags

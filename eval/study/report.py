@@ -27,7 +27,9 @@ def _pct(x) -> str:
 
 def blocks(results: dict, meta: dict, scale) -> list:
     """The report as [("h", text) | ("p", text) | ("table", header, rows) | ("img", path, alt)]."""
-    b = [("h", f"GTRL study — {meta['scale']} scale, world {meta['world']}"),
+    changed = meta.get("overrides") or {}
+    b = [("h", f"GTRL study — {meta['scale']} scale{' (changed sizes)' if changed else ''}, "
+               f"world {meta['world']}"),
          ("p", f"Command: `{meta['command']}`; commit {meta['commit']}; machine: "
                f"{meta['machine']['device']} ({meta['machine']['cpu_count']} CPU cores, "
                f"{meta['machine']['cpu']}), jax {meta['machine']['jax']}. Every number here is "
@@ -35,6 +37,11 @@ def blocks(results: dict, meta: dict, scale) -> list:
                f"the paper's are beside them for comparison, not as claims of this scale."),
          ("table", ["stage", "wall time"], [[s, f"{r.get('wall_s', math.nan):.0f} s"]
                                             for s, r in results.items()])]
+    if changed:
+        b.insert(2, ("p", f"This study changes the {meta['scale']} scale's sizes: "
+                          + ", ".join(f"{k} = {v!r}" for k, v in changed.items())
+                          + f". Its numbers are those of these sizes, not of the {meta['scale']} "
+                            f"scale as shipped."))
     if "methods" in results:
         r = results["methods"]
         b += [("h", "1. Methods: learning curves"), ("img", "methods/learning_curves.png", "curves"),
@@ -92,7 +99,11 @@ def blocks(results: dict, meta: dict, scale) -> list:
         b += [("h", "5. Complexity"),
               ("p", f"Measured on {r['device']} (JAX, batch 1) and {r['cpu']} (numpy runtime); "
                     f"training time from the methods stage's runs (compile included; several "
-                    f"seeds trained together). Paper: {r['paper_machine']}."),
+                    f"seeds trained together"
+                    + (f"; {r['methods_trained_at_once']} methods shared the device at once, so "
+                       f"each one's wall time is longer than alone"
+                       if r.get("methods_trained_at_once", 1) > 1 else "")
+                    + f"). Paper: {r['paper_machine']}."),
               ("table", ["model", "MACs (M)", "XLA FLOPs (M)", "params (M)", "JAX ms",
                          "numpy ms", "train h / 100 k steps"], rows)]
     if "ablation" in results:

@@ -28,8 +28,15 @@ class StudyScale:
     """Training seeds (agents) per method (paper: 5)."""
     total_steps: int
     """Env steps per agent and method (paper: 100 k)."""
+    parallel_methods: int = 1
+    """Methods trained at once, in threads of one process: on a GPU their compiles and GTRL's
+    pre-training overlap the others' training (each method's replay must fit beside the others')."""
     env: dict = dataclasses.field(default_factory=dict)
     """EnvConfig overrides on top of the preset's (near goals at demo scale, ...)."""
+    train: dict = dataclasses.field(default_factory=dict)
+    """TrainConfig overrides on top of the preset's (e.g. checkpoint_every)."""
+    model: dict = dataclasses.field(default_factory=dict)
+    """ModelConfig overrides on top of the preset's (the methods' encoders are set per method)."""
     demo_episodes: int = 200
     """Expert demonstrations for pre-training (paper: 200 human trajectories)."""
     pretrain_epochs: int = 100
@@ -99,11 +106,40 @@ SCALES = {
 }
 
 
-def scale(name: str) -> StudyScale:
-    """The named scale (GTRLError listing the valid names otherwise)."""
+_DICTS = ("env", "train", "model", "planner")   # StudyScale fields that hold overrides
+
+
+def scale(name: str, overrides: dict | None = None) -> StudyScale:
+    """The named scale with `overrides` ({field: value}; `env.F`, `train.F`, `model.F`,
+    `planner.F` set one key of those dicts), GTRLError naming the valid names and fields otherwise."""
     if name not in SCALES:
         raise GTRLError(f"unknown study scale {name!r}; choose one of {sorted(SCALES)}")
-    return SCALES[name]
+    base = SCALES[name]
+    changes, fields = {}, {f.name: f for f in dataclasses.fields(StudyScale)}
+    for key, value in (overrides or {}).items():
+        group, _, field = key.rpartition(".")
+        if group in _DICTS:
+            changes[group] = {**changes.get(group, getattr(base, group)), field: value}
+            continue
+        if group or key not in fields or key == "name":
+            raise GTRLError(f"unknown study setting {key!r}; settable: "
+                            f"{sorted(set(fields) - {'name'} - set(_DICTS))} and "
+                            f"{' / '.join(g + '.FIELD' for g in _DICTS)}")
+        default = getattr(base, key)
+        if isinstance(default, tuple):
+            value = tuple(value) if isinstance(value, (list, tuple)) else (value,)
+        elif isinstance(default, int) and not isinstance(value, int) or \
+                isinstance(default, str) and not isinstance(value, str):
+            raise GTRLError(f"study setting {key}={value!r}: expected {type(default).__name__}")
+        changes[key] = value
+    return dataclasses.replace(base, **changes)
 
 
-__all__ = ["StudyScale", "SCALES", "scale"]
+def overrides_of(sc: StudyScale) -> dict:
+    """{field: value} where `sc` differs from its named scale (empty for the scale as shipped)."""
+    base = SCALES[sc.name]
+    return {f.name: getattr(sc, f.name) for f in dataclasses.fields(sc)
+            if getattr(sc, f.name) != getattr(base, f.name)}
+
+
+__all__ = ["StudyScale", "SCALES", "scale", "overrides_of"]

@@ -44,7 +44,13 @@ def _summary_row(results: list[dict]) -> dict:
 
 def methods(study: Study) -> dict:
     """Learning curves of GoT-SAC, ViT-SAC, ConvNet-SAC and GTRL, the same env steps each."""
-    runs = {name: study.method_run(name) for name in METHODS}
+    workers = max(1, min(study.scale.parallel_methods, len(METHODS)))
+    if workers == 1:
+        runs = {name: study.method_run(name) for name in METHODS}
+    else:                               # each run is its own compiled program: threads overlap them
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(workers) as pool:
+            runs = dict(zip(METHODS, pool.map(study.method_run, METHODS)))
     curves = {name: curve_lib.seed_curves(run) for name, run in runs.items()}
     table = {name: curve_lib.summary(c) for name, c in curves.items()}
     d = study.stage_dir("methods")
@@ -256,7 +262,8 @@ def complexity(study: Study) -> dict:
     dev = jax.devices()[0]
     out = {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
            "cpu": platform.processor() or platform.machine(), "models": {},
-           "paper": PAPER["complexity"], "paper_machine": "GTX 1660 SUPER"}
+           "paper": PAPER["complexity"], "paper_machine": "GTX 1660 SUPER",
+           "methods_trained_at_once": max(1, min(study.scale.parallel_methods, len(METHODS)))}
     for name in ("got_sac", "vit_sac"):
         run = study.method_run(name)
         params, cfg = agents(run)[0]

@@ -4,6 +4,7 @@
     gtrl study --scale paper --out runs/study-paper --stages methods attention
     gtrl study --scale paper --out runs/study-paper --budget-minutes 9   # resumable parts
     gtrl study --scale demo --out runs/study-demo --force attention      # redo one stage
+    gtrl study --scale paper --out runs/study-p20k --set total_steps=20000 --stages methods
 
 Stages: methods, boxplot, attention, perturbation, complexity, ablation, generalisation, loop
 (eval/study/). A finished stage is skipped on re-run; a killed study (or one stopped by its
@@ -33,16 +34,21 @@ def add_arguments(parser) -> None:
     parser.add_argument("--budget-minutes", type=float, default=None,
                         help="stop (with checkpoints) when this much time has passed; run the "
                              "same command again to continue (the paper scale's GPU calls)")
+    parser.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                        help="change the scale's sizes, e.g. --set total_steps=20000 seeds=3 "
+                             "env.max_steps=150 (the report names every change)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def run(args) -> int:
     from eval.study import run_study
+    from eval.throughput import parse_override
 
     if args.budget_minutes is not None and not args.budget_minutes > 0:
         raise GTRLError("--budget-minutes must be > 0")
     res = run_study(args.scale, args.out, args.stages, args.world, args.force,
-                    args.budget_minutes, progress=not args.no_progress)
+                    args.budget_minutes, progress=not args.no_progress,
+                    overrides=dict(parse_override(item) for item in args.set))
     if res["incomplete"]:
         print(f"gtrl study: stopped in stage {res['incomplete']} at the time budget; run the "
               f"same command again to continue. Report so far: {res['report']}")
