@@ -10,7 +10,8 @@
 # Steps: env (env throughput), train (training throughput), gvv (GTRL vs vanilla on lab),
 # profile (XLA cost analysis + device-kernel trace of the SAC update, then PROFILE_VARIANTS),
 # study (the paper-scale study stages of STUDY_ARGS, e.g. "--stages methods --budget-minutes 8"),
-# planner (the DWA baseline on the fixed 20 x 50 evaluation sets of PLANNER_WORLDS).
+# planner (the DWA baseline on the fixed 20 x 50 evaluation sets of PLANNER_WORLDS),
+# envdr (env throughput with domain randomisation and with 8 pedestrians).
 set -u
 OUT=${OUT:-/tmp/gpu_all}
 STAGE=$(mktemp -d)
@@ -58,11 +59,17 @@ for s in $STEPS; do
              done ;;
     study) step study "${STUDY_CAP:-500}" python3 -m train.cli study --scale paper \
              --out "$STAGE/study_paper" --no-progress $STUDY_ARGS ;;
+    envdr) for v in "--randomize" "--set pedestrians=8"; do    # the cost of DR and of a crowd
+             step "env_$(echo "$v" | tr -dc a-z0-9)" "${ENV_CAP:-150}" python3 -m train.cli \
+               bench-env --n-envs 1024 4096 --sizes 160x120 80x60 --raycasters analytic \
+               --steps 20 --repeats 3 --max-seconds 90 $v \
+               --json "$STAGE/env_throughput_gpu_$(echo "$v" | tr -dc a-z0-9).json"
+           done ;;
     planner) for w in ${PLANNER_WORLDS:-lab office}; do
                step "planner_$w" "${PLANNER_CAP:-150}" python3 -m train.cli baseline --world "$w" \
                  --batch 1000 --json "$STAGE/baseline_dwa_$w.json"
              done ;;
-    *) echo "unknown step $s (env, train, gvv, profile, study, planner)" | tee -a "$OUT/summary.txt" ;;
+    *) echo "unknown step $s (env, train, gvv, profile, study, planner, envdr)" | tee -a "$OUT/summary.txt" ;;
   esac
 done
 true

@@ -71,6 +71,62 @@ class EnvConfig:
     """Weight of -|omega_t - omega_{t-1}| (reference code: 0.25; paper: 0)."""
     max_steps: int = 200
     """Steps per episode before a time-out (a truncation, not a terminal state)."""
+    # ---- moving obstacles (envs/pedestrians.py): none by default
+    pedestrians: int = 0
+    """Pedestrians walking between random waypoints; touching one is a collision."""
+    pedestrian_radius: float = 0.25
+    """Radius of a pedestrian's cylinder, metres."""
+    pedestrian_height: float = 1.7
+    """Height of a pedestrian's cylinder, metres (above the camera)."""
+    pedestrian_speed: tuple[float, float] = (0.3, 1.2)
+    """Range of a pedestrian's walking speed, m/s (drawn per pedestrian and episode)."""
+    pedestrian_keepout: float = 1.5
+    """Pedestrians start at least this far from the robot's start, metres."""
+    pedestrian_robot_gap: float = 0.1
+    """A pedestrian waits rather than step within this gap of the robot's footprint circle, m."""
+    # ---- domain randomisation (envs/randomization.py): drawn per episode; all off by default
+    dr_light_deg: float = 0.0
+    """Light direction jitter: azimuth +- this many degrees, elevation +- half of it."""
+    dr_light_intensity: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the directional (diffuse) light."""
+    dr_ambient: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the ambient light."""
+    dr_gamma: tuple[float, float] = (1.0, 1.0)
+    """Range of the per-episode exposure curve: linear colour c -> c ** gamma."""
+    dr_hue: float = 0.0
+    """Hue shift of every primitive (and of the floor), +- this fraction of the colour circle."""
+    dr_saturation: tuple[float, float] = (1.0, 1.0)
+    """Range of the per-primitive saturation factor."""
+    dr_value: tuple[float, float] = (1.0, 1.0)
+    """Range of the per-primitive brightness (HSV value) factor."""
+    dr_floor_tile: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the floor checker's tile size."""
+    dr_camera_height: float = 0.0
+    """Camera mount height jitter, +- metres."""
+    dr_camera_pitch_deg: float = 0.0
+    """Camera pitch jitter, +- degrees (positive: the optical axis tilts up)."""
+    dr_camera_yaw_deg: float = 0.0
+    """Camera yaw jitter against the robot's heading, +- degrees."""
+    dr_fov_scale: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the field of view (the lens circle still spans the width)."""
+    dr_noise_scale: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on image_noise_std (no effect when that is 0)."""
+    dr_blur_p: float = 0.0
+    """Probability that an episode's frames are blurred (a 2x2 box filter)."""
+    dr_frame_drop_p: float = 0.0
+    """Probability per step that the camera repeats its previous frame."""
+    dr_v_scale: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the commanded linear speed (the robot's true v_max)."""
+    dr_omega_scale: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the commanded angular speed."""
+    dr_latency_p: float = 0.0
+    """Probability per step that the previous command is applied instead of the new one."""
+
+    @property
+    def randomized(self) -> bool:
+        """Whether any dr_ field differs from its default (the plain env's program otherwise)."""
+        return any(getattr(self, f.name) != f.default for f in dataclasses.fields(self)
+                   if f.name.startswith("dr_"))
 
     def __post_init__(self):
         def integer(name, low):
@@ -92,6 +148,7 @@ class EnvConfig:
         integer("physics_substeps", 1)
         integer("reset_candidates", 1)
         integer("max_steps", 1)
+        integer("pedestrians", 0)
         check(self.channels in (1, 3), f"EnvConfig.channels must be 1 (grey) or 3 (RGB), got {self.channels!r}")
         check(self.raycaster in ("analytic", "mjx"),
               f"EnvConfig.raycaster must be 'analytic' or 'mjx', got {self.raycaster!r}")
@@ -113,9 +170,58 @@ class EnvConfig:
         check(self.start_clearance >= self.collision_margin,
               f"EnvConfig.start_clearance ({self.start_clearance}) must be >= collision_margin "
               f"({self.collision_margin}), or episodes could start in collision")
+        self._check_randomization(number)
+        number("pedestrian_radius", 0.0, strict=True)
+        number("pedestrian_keepout", 0.0)
+        number("pedestrian_robot_gap", 0.0)
+        ps = self.pedestrian_speed
+        check(isinstance(ps, tuple) and len(ps) == 2 and 0 <= ps[0] <= ps[1] <= 3.0,
+              f"EnvConfig.pedestrian_speed must be a range (low, high) in m/s with 0 <= low <= "
+              f"high <= 3, got {ps!r}")
+        check(self.pedestrian_height > self.camera_height + self.dr_camera_height,
+              f"EnvConfig.pedestrian_height ({self.pedestrian_height} m) must be above the "
+              f"camera (camera_height + dr_camera_height = "
+              f"{self.camera_height + self.dr_camera_height} m)")
+        check(self.pedestrian_speed[1] * self.dt <= 2 * (self.pedestrian_radius + 0.02),
+              f"EnvConfig.pedestrian_speed's high end x dt must be <= 2 x (pedestrian_radius + "
+              f"0.02 m), or a pedestrian could step through a thin wall")
         check(self.goal_max_distance >= self.goal_min_distance,
               f"EnvConfig.goal_max_distance ({self.goal_max_distance}) must be >= "
               f"goal_min_distance ({self.goal_min_distance})")
+
+
+    def _check_randomization(self, number) -> None:
+        def span(name, low, high=math.inf):
+            v = getattr(self, name)
+            check(isinstance(v, tuple) and len(v) == 2
+                  and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                          and math.isfinite(x) for x in v) and low <= v[0] <= v[1] <= high,
+                  f"EnvConfig.{name} must be a range (low, high) with {low} <= low <= high"
+                  f"{f' <= {high}' if math.isfinite(high) else ''}, got {v!r}")
+
+        for name in ("dr_light_intensity", "dr_ambient", "dr_saturation", "dr_value",
+                     "dr_noise_scale", "dr_v_scale", "dr_omega_scale"):
+            span(name, 0.0)
+        span("dr_gamma", 0.1, 10.0)
+        span("dr_floor_tile", 0.1)
+        span("dr_fov_scale", 0.1)
+        for name in ("dr_light_deg", "dr_hue", "dr_camera_height", "dr_camera_pitch_deg",
+                     "dr_camera_yaw_deg"):
+            number(name, 0.0)
+        for name in ("dr_blur_p", "dr_frame_drop_p", "dr_latency_p"):
+            number(name, 0.0)
+            check(getattr(self, name) <= 1.0, f"EnvConfig.{name} is a probability (<= 1), "
+                                               f"got {getattr(self, name)!r}")
+        check(self.dr_hue <= 0.5, f"EnvConfig.dr_hue must be <= 0.5 (half the colour circle), "
+                                  f"got {self.dr_hue}")
+        check(self.dr_camera_pitch_deg < 45.0 and self.dr_camera_yaw_deg < 45.0,
+              "EnvConfig.dr_camera_pitch_deg and dr_camera_yaw_deg must be < 45 degrees")
+        check(self.dr_camera_height < self.camera_height - 0.05,
+              f"EnvConfig.dr_camera_height ({self.dr_camera_height} m) must keep the camera at "
+              f"least 0.05 m above the floor (camera_height {self.camera_height} m)")
+        check(self.fov_deg * self.dr_fov_scale[1] < 360.0,
+              f"EnvConfig.fov_deg x dr_fov_scale's high end must stay < 360 degrees, got "
+              f"{self.fov_deg * self.dr_fov_scale[1]}")
 
 
 def default_config(**overrides) -> EnvConfig:

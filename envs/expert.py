@@ -20,6 +20,9 @@ mapping RL uses; the reference collector's 2π ω scale is not copied).
    step with the env's exact kinematics (the velocity servos are deadbeat, see envs/mjcf.py) and
    footprint clearance; if the nominal one would come closer than `safety_margin` to an
    obstacle, the safe candidate with the lowest cost-to-go at its end pose is taken.
+   Pedestrians (EnvConfig.pedestrians) count with a one-step look-ahead: each one is assumed
+   to walk on towards its waypoint at its speed for the step, and the clearance to it must keep
+   `pedestrian_margin` more; when no candidate is safe, the one with the most clearance is taken.
 
 DART-style noise (`noisy_action`) perturbs the executed action while the clean action stays the
 label, so demonstrations also cover the states a slightly wrong learner reaches.
@@ -67,13 +70,16 @@ class ExpertConfig:
     """Heading error (rad) above which the expert turns in place (v = 0)."""
     safety_margin: float = 0.08
     """Footprint clearance (m) the next step must keep, else the safety filter picks another action."""
+    pedestrian_margin: float = 0.17
+    """Extra clearance (m) kept to a pedestrian's predicted position (they may turn or speed up)."""
 
     def __post_init__(self):
         for name in ("resolution", "lookahead", "turn_gain", "stop_angle"):
             v = getattr(self, name)
             check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0,
                   f"ExpertConfig.{name} must be a positive number, got {v!r}")
-        for name in ("wall_distance", "wall_weight", "blocked_cost", "safety_margin"):
+        for name in ("wall_distance", "wall_weight", "blocked_cost", "safety_margin",
+                     "pedestrian_margin"):
             v = getattr(self, name)
             check(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0,
                   f"ExpertConfig.{name} must be a number >= 0, got {v!r}")
@@ -203,16 +209,25 @@ class Expert:
         vv, ww = np.meshgrid(vs, ws)
         return jnp.asarray(np.stack([vv.ravel(), ww.ravel()], -1), jnp.float32)
 
-    def predict(self, pose, v, omega):
-        """(end pose, min footprint clearance over the substeps) of one env step, as NavEnv moves."""
+    def predict(self, pose, v, omega, peds=None):
+        """(end pose, min footprint clearance over the substeps) of one env step, as NavEnv
+        moves; with `peds` (already advanced one step) their clearance less pedestrian_margin."""
         jax, jnp = _jax()
         c = self.env.config
         h = c.dt / c.physics_substeps
 
+        def clearance(p):
+            if peds is None:
+                return self.env.clearance(p)
+            from envs.pedestrians import footprint_clearance
+            to_peds = footprint_clearance(peds["xy"], p, c.footprint_length, c.footprint_width,
+                                          c.pedestrian_radius)
+            return jnp.minimum(self.env.clearance(p), to_peds - self.cfg.pedestrian_margin)
+
         def sub(p, _):
             x, y, yaw = p[0], p[1], p[2]
             np_ = jnp.stack([x + h * v * jnp.cos(yaw), y + h * v * jnp.sin(yaw), yaw + h * omega])
-            return np_, self.env.clearance(np_)
+            return np_, clearance(np_)
 
         end, clear = jax.lax.scan(sub, pose, None, length=c.physics_substeps)
         return end, jnp.min(clear)
@@ -221,29 +236,43 @@ class Expert:
         r, c = self.cell_of(xy)
         return field[r, c]
 
-    def command(self, field, pose, goal_xy):
-        """Safe (v, omega): the nominal pure-pursuit command unless it comes too close to an obstacle."""
+    def command(self, field, pose, goal_xy, peds=None):
+        """Safe (v, omega): the nominal pure-pursuit command unless it comes too close to an
+        obstacle (or, with `peds` = state.info["peds"], to where a pedestrian walks next)."""
         jax, jnp = _jax()
         pose = jnp.asarray(pose, jnp.float32)
         goal_xy = jnp.asarray(goal_xy, jnp.float32)
         v, omega = self.nominal(field, pose, goal_xy)
         margin = self.env.config.collision_margin + self.cfg.safety_margin
-        _, clear = self.predict(pose, v, omega)
+        ahead = None if peds is None else self.pedestrians_ahead(peds)
+        _, clear = self.predict(pose, v, omega, ahead)
         cand = self._candidates
-        ends, clears = jax.vmap(lambda vw: self.predict(pose, vw[0], vw[1]))(cand)
+        ends, clears = jax.vmap(lambda vw: self.predict(pose, vw[0], vw[1], ahead))(cand)
         score = jax.vmap(lambda e: self.field_value(field, e[:2]))(ends)
         # prefer safe candidates; among them the lowest cost-to-go, ties to the nominal command
         score = score + 1e-3 * jnp.abs(cand[:, 1] - omega) + jnp.where(clears >= margin, 0.0, _BIG)
         best = jnp.argmin(score)
         any_safe = jnp.any(clears >= margin)
-        use_nominal = (clear >= margin) | ~any_safe
+        if peds is not None:            # boxed in by pedestrians: the most clearance
+            best = jnp.where(any_safe, best, jnp.argmax(clears))
+            use_nominal = clear >= margin
+        else:
+            use_nominal = (clear >= margin) | ~any_safe
         return jnp.where(use_nominal, v, cand[best, 0]), jnp.where(use_nominal, omega, cand[best, 1])
 
-    def action(self, field, pose, goal_xy):
+    def pedestrians_ahead(self, peds):
+        """The pedestrians one step on, each walking straight at its speed towards its waypoint."""
+        _, jnp = _jax()
+        to = peds["target"] - peds["xy"]
+        dist = jnp.linalg.norm(to, axis=-1)
+        stride = jnp.minimum(peds["speed"] * self.env.config.dt, dist)
+        return {**peds, "xy": peds["xy"] + to * (stride / jnp.maximum(dist, 1e-6))[:, None]}
+
+    def action(self, field, pose, goal_xy, peds=None):
         """The expert's normalised action (2,) in [-1, 1]: the inverse of NavEnv.command."""
         jax, jnp = _jax()
         c = self.env.config
-        v, omega = self.command(field, pose, goal_xy)
+        v, omega = self.command(field, pose, goal_xy, peds)
         a = jnp.stack([2.0 * v / c.v_max - 1.0, omega / c.omega_max])
         return jnp.clip(a, -1.0, 1.0)
 
@@ -272,7 +301,8 @@ def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, r
     noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
 
     def policy(state, t):
-        clean = jax.vmap(expert.action)(fields, state.info["pose"], state.info["goal_xy"])
+        clean = jax.vmap(expert.action)(fields, state.info["pose"], state.info["goal_xy"],
+                                        state.info.get("peds"))
         if noise_std <= 0:
             return clean, clean
         k = jax.vmap(lambda kk: jax.random.fold_in(kk, t))(noise_keys)

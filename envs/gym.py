@@ -296,7 +296,7 @@ def _vector_step(env: NavEnv, states: State, actions, with_final: bool):
     final_obs = None
     if with_final:
         render = jax.vmap(lambda f: env.observe(f["key"], f["pose"], f["goal_xy"], f["data"],
-                                                f["prev_image"]))
+                                                f["prev_image"], look=f["dr"], peds=f["peds"]))
         final_obs = jax.lax.cond(jnp.any(tr.done > 0), render,
                                  lambda f: jax.tree_util.tree_map(jnp.zeros_like, new.obs), final)
     return new, out, final_obs

@@ -10,6 +10,10 @@ Pure functions of a `State` (users vmap them): `reset(key)`, `reset_to(key, pose
 3. reward r_h + r_a + r_g + r_c (+ r_s), success within goal_radius (collision wins when
    both happen), time-out after max_steps = truncation (done = 1, truncation = 1);
 4. a new fisheye frame (noise from the state's key) is appended to the frame stack.
+With domain randomisation on (EnvConfig's dr_* fields, envs/randomization.py) each episode
+draws its looks, camera and dynamics at reset (state.info["dr"]); off, nothing of it runs.
+With `pedestrians` > 0, moving cylinders walk the world (envs/pedestrians.py, state.info["peds"]):
+they move first in each step, and touching one is a collision like touching a wall.
 The env does not reset itself: wrap it in `envs.wrappers.AutoReset` for training.
 """
 from __future__ import annotations
@@ -26,6 +30,7 @@ from envs.camera import FisheyeCamera
 from envs.collision import footprint_clearance, point_clearance
 from envs.env_config import EnvConfig
 from envs.mjcf import build_model
+from envs import pedestrians, randomization
 from envs.raycast import Renderer
 from envs.reward import goal_state, reward, wrap_angle
 from envs.sampling import EpisodeSampler
@@ -62,6 +67,8 @@ class Transition(NamedTuple):
     key: jax.Array
     key_noise: jax.Array
     key_reset: jax.Array
+    dr: dict | None = None  # the episode's randomisation (its last command updated), if on
+    peds: dict | None = None  # the pedestrians after this step, if any
 
 
 class NavEnv:
@@ -78,7 +85,9 @@ class NavEnv:
         self.camera = FisheyeCamera(cfg.image_width, cfg.image_height, cfg.fov_deg,
                                     cfg.camera_forward, cfg.camera_height)
         self.renderer = Renderer(self.camera, self.arrays, cfg.raycaster, cfg.channels,
-                                 cfg.image_noise_std, self.mjx_model, self.robot_body)
+                                 cfg.image_noise_std, self.mjx_model, self.robot_body,
+                                 cfg.dr_camera_height, cfg.pedestrians, cfg.pedestrian_radius,
+                                 cfg.pedestrian_height)
         self.sampler = EpisodeSampler(self.world, cfg)
         self._data0 = self._initial_data()
 
@@ -154,29 +163,56 @@ class NavEnv:
             self.check_episode(pose, goal_xy)
         pose = jnp.asarray(pose, jnp.float32).at[2].set(wrap_angle(jnp.asarray(pose, jnp.float32)[2]))
         goal = jnp.asarray(goal_xy, jnp.float32)
+        dr = self.draw_randomization(key)
+        peds = self.place_pedestrians(key, pose)
         key, k_noise = jax.random.split(key)
         data = self.data_at(pose)
-        obs = self.observe(k_noise, pose, goal, data)
+        obs = self.observe(k_noise, pose, goal, data, look=dr, peds=peds)
         dist = jnp.linalg.norm(goal - pose[:2])
         zero = jnp.float32(0.0)
         info = {"pose": pose, "goal_xy": goal, "success": zero, "collision": zero,
                 "truncation": zero, "steps": jnp.int32(0), "key": key,
                 "prev_dist": dist, "prev_omega": zero}
-        metrics = {"distance": dist, "clearance": self.clearance(pose),
+        if dr is not None:
+            info["dr"] = dr
+        if peds is not None:
+            info["peds"] = peds
+        metrics = {"distance": dist, "clearance": self.clearance(pose, peds),
                    "r_h": zero, "r_a": zero, "r_g": zero, "r_c": zero, "r_s": zero}
         return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
     def step(self, state: State, action) -> State:
         """One control step (no auto-reset: a done state keeps stepping)."""
         tr = self.transition(state, action)
-        obs = self.observe(tr.key_noise, tr.pose, state.info["goal_xy"], tr.data, state.obs["image"])
+        obs = self.observe(tr.key_noise, tr.pose, state.info["goal_xy"], tr.data, state.obs["image"],
+                           look=tr.dr, peds=tr.peds)
         return self.pack(state, tr, obs, tr.data, tr.pose, state.info["goal_xy"], tr.steps, tr.dist, tr.omega)
 
     # ------------------------------------------------------------------ building blocks
-    def clearance(self, pose):
-        """Footprint clearance (m) at pose (..., 3): exact distance, <= 0 when overlapping."""
-        return footprint_clearance(self.arrays, pose, self.config.footprint_length,
-                                   self.config.footprint_width)
+    def draw_randomization(self, key):
+        """The episode's domain randomisation drawn from (a fold of) its reset key, or None
+        when it is off."""
+        if not self.config.randomized:
+            return None
+        return randomization.draw(jax.random.fold_in(key, randomization.DR_SALT), self.config,
+                                  self.renderer.tables)
+
+    def clearance(self, pose, peds=None):
+        """Footprint clearance (m) at pose (..., 3): exact distance, <= 0 when overlapping;
+        with `peds` (state.info["peds"], one pose) to the pedestrians too."""
+        cfg = self.config
+        clear = footprint_clearance(self.arrays, pose, cfg.footprint_length, cfg.footprint_width)
+        if peds is None:
+            return clear
+        return jnp.minimum(clear, pedestrians.footprint_clearance(
+            peds["xy"], pose, cfg.footprint_length, cfg.footprint_width, cfg.pedestrian_radius))
+
+    def place_pedestrians(self, key, pose):
+        """The episode's pedestrians placed from (a fold of) its reset key, or None."""
+        if not self.config.pedestrians:
+            return None
+        return pedestrians.place(jax.random.fold_in(key, pedestrians.PED_SALT), self.sampler,
+                                 self.arrays, self.config, pose[:2])
 
     def data_at(self, pose, data=None, where=True):
         """mjx.Data at rest at pose (where `where` holds; `data` elsewhere).
@@ -190,24 +226,30 @@ class NavEnv:
         return base.replace(qpos=pick(pose, base.qpos), qvel=pick(z, base.qvel),
                             ctrl=pick(z, base.ctrl), time=pick(jnp.float32(0.0), base.time))
 
-    def observe(self, key, pose, goal, data, prev_image=None, first=None):
-        """obs dict at pose: the new frame stacked onto prev_image (or repeated if none/first)."""
+    def observe(self, key, pose, goal, data, prev_image=None, first=None, look=None, peds=None):
+        """obs dict at pose: the new frame stacked onto prev_image (or repeated if none/first);
+        `look` is the episode's randomisation (state.info.get("dr")), `peds` its pedestrians."""
         cfg = self.config
-        frame = self.renderer.render(pose, key, data)
+        moving = None if peds is None else (peds["xy"], pedestrians.shading_rows(peds["xy"], cfg))
+        frame = self.renderer.render(pose, key, data, look, moving)
         repeated = jnp.tile(frame, (1, 1, cfg.frames))
         if prev_image is None:
             image = repeated
         else:
+            if look is not None and cfg.dr_frame_drop_p > 0:   # the camera repeats its frame
+                dropped, _ = randomization.step_coins(key, cfg)
+                frame = jnp.where(dropped, prev_image[..., -cfg.channels:], frame)
             image = jnp.concatenate([prev_image[..., cfg.channels:], frame], axis=-1)
             if first is not None:
                 image = jnp.where(first, repeated, image)
         return {"image": image, "goal": goal_state(pose, goal, cfg.lambda_goal)}
 
-    def physics(self, data, v, omega):
+    def physics(self, data, v, omega, peds=None):
         """physics_substeps mjx.steps, stopping at the last clear substep. -> (data, collided, clearance).
 
         A halted robot keeps its last clear qpos with qvel = 0 (its derived fields stay those
-        of the rejected substep until the next mjx.step; see `data_at`)."""
+        of the rejected substep until the next mjx.step; see `data_at`). With `peds` (already
+        moved this step) a pedestrian that walked into the robot is a collision at once."""
         cfg, model = self.config, self.mjx_model
         zero3 = jnp.zeros(3, jnp.float32)
 
@@ -216,7 +258,7 @@ class NavEnv:
             yaw = d.qpos[2]
             ctrl = jnp.stack([v * jnp.cos(yaw), v * jnp.sin(yaw), omega]).astype(jnp.float32)
             nd = mjx.step(model, d.replace(ctrl=ctrl))
-            new_clear = self.clearance(nd.qpos)
+            new_clear = self.clearance(nd.qpos, peds)
             hit = ~stopped & (new_clear < cfg.collision_margin)
             halt = stopped | hit
             # halted: keep the last clear pose at rest (state variables only, see data_at)
@@ -224,7 +266,9 @@ class NavEnv:
                            time=jnp.where(halt, d.time, nd.time))
             return (d, halt, jnp.where(halt, clear, new_clear)), None
 
-        init = (data, jnp.bool_(False), self.clearance(data.qpos))
+        clear0 = self.clearance(data.qpos, peds)
+        stopped0 = jnp.bool_(False) if peds is None else clear0 < cfg.collision_margin
+        init = (data, stopped0, clear0)
         # unrolled: a short device-side while loop would sync with the host every substep on GPU
         (data, collided, clear), _ = jax.lax.scan(substep, init, None, length=cfg.physics_substeps,
                                                   unroll=True)
@@ -234,8 +278,20 @@ class NavEnv:
         """Physics, flags and reward of one step; the observation is left to the caller."""
         cfg, info = self.config, state.info
         key, k_noise, k_reset = jax.random.split(info["key"], 3)
-        v, omega = self.command(action)
-        data, collision, clear = self.physics(state.pipeline_state, v, omega)
+        dr = info.get("dr")
+        if dr is None:
+            v, omega = self.command(action)
+        else:                               # the episode's dynamics: scales and latency
+            action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+            _, late = randomization.step_coins(k_noise, cfg)
+            v, omega = self.command(jnp.where(late, dr["prev_action"], action))
+            v, omega = v * dr["v_scale"], omega * dr["omega_scale"]
+            dr = {**dr, "prev_action": action}
+        peds = info.get("peds")
+        if peds is not None:                # pedestrians move first, then the robot
+            peds = pedestrians.walk(jax.random.fold_in(k_noise, pedestrians.PED_SALT), peds,
+                                    self.sampler, self.arrays, cfg, state.pipeline_state.qpos[:2])
+        data, collision, clear = self.physics(state.pipeline_state, v, omega, peds)
         q = data.qpos
         pose = jnp.stack([q[0], q[1], wrap_angle(q[2])])
         dist = jnp.linalg.norm(info["goal_xy"] - pose[:2])
@@ -248,13 +304,17 @@ class NavEnv:
         return Transition(data=data, pose=pose, dist=dist, omega=omega, steps=steps,
                           success=f(success), collision=f(collision), truncation=f(truncation),
                           done=f(success | collision | truncation), reward=r, metrics=metrics,
-                          key=key, key_noise=k_noise, key_reset=k_reset)
+                          key=key, key_noise=k_noise, key_reset=k_reset, dr=dr, peds=peds)
 
     def pack(self, state, tr: Transition, obs, data, pose, goal, steps, prev_dist, prev_omega) -> State:
         """The next State: flags and reward from the transition, pose/goal/obs as given."""
         info = {**state.info, "pose": pose, "goal_xy": goal, "success": tr.success,
                 "collision": tr.collision, "truncation": tr.truncation, "steps": steps,
                 "key": tr.key, "prev_dist": prev_dist, "prev_omega": prev_omega}
+        if tr.dr is not None:
+            info["dr"] = tr.dr
+        if tr.peds is not None:
+            info["peds"] = tr.peds
         return state.replace(pipeline_state=data, obs=obs, reward=tr.reward, done=tr.done,
                              metrics={**state.metrics, **tr.metrics}, info=info)
 

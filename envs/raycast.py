@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.randomization import blur, camera_rays
 from envs.shading import shade, shading_tables, to_uint8
 from envs.world import WorldArrays
 from gtrl_common.errors import GTRLError
@@ -51,16 +52,18 @@ class AnalyticScene:
     `oz`, grouped by the cheapest exact test: each group maps "tall" (top above the camera)
     and "low" to column dicts; `gid` columns hold the geom ids (int32)."""
     oz: float
-    aligned: dict    # {"tall"|"low": gid, x0, x1, y0, y1, h}: boxes with yaw = k * 90 deg
-    rotated: dict    # {"tall"|"low": gid, cx, cy, cos, sin, hx, hy, h}: other boxes
-    cylinders: dict  # {"tall"|"low": gid, cx, cy, r, h}
+    aligned: dict    # {"tall"|"low"|"mid": gid, x0, x1, y0, y1, h}: boxes with yaw = k * 90 deg
+    rotated: dict    # {"tall"|"low"|"mid": gid, cx, cy, cos, sin, hx, hy, h}: other boxes
+    cylinders: dict  # {"tall"|"low"|"mid": gid, cx, cy, r, h}
     num_geoms: int   # floor + boxes + cylinders
 
 
-def _groups(rows: list, names: tuple, oz: float) -> dict:
-    """Split rows (last entry = height) into tall/low column dicts; empty groups left out."""
+def _groups(rows: list, names: tuple, oz: float, jitter: float = 0.0) -> dict:
+    """Split rows (last entry = height) into tall/low column dicts, and "mid" for heights that
+    a camera at oz +- jitter may be above or below; empty groups left out."""
     out = {}
-    for kind, keep in (("tall", lambda h: h >= oz), ("low", lambda h: h < oz)):
+    for kind, keep in (("tall", lambda h: h >= oz + jitter), ("low", lambda h: h < oz - jitter),
+                       ("mid", lambda h: oz - jitter <= h < oz + jitter)):
         sel = [r for r in rows if keep(r[-1])]
         if sel:
             table = np.asarray(sel, np.float64)
@@ -69,8 +72,11 @@ def _groups(rows: list, names: tuple, oz: float) -> dict:
     return out
 
 
-def analytic_scene(arrays: WorldArrays, oz: float) -> AnalyticScene:
-    """Group the world's primitives for a camera at height oz. Boxes whose yaw is within 1e-9
+def analytic_scene(arrays: WorldArrays, oz: float, jitter: float = 0.0,
+                   moving: int = 0) -> AnalyticScene:
+    """Group the world's primitives for a camera at height oz (+- jitter: domain
+    randomisation's mount height, cast with a traced height); `moving` tall cylinders
+    (pedestrians) get the geom ids after the world's and are cast from traced centres. Boxes whose yaw is within 1e-9
     rad of a multiple of 90 deg count as axis-aligned (half sizes swapped for odd multiples)."""
     aligned, rotated = [], []
     nb = len(arrays.box_yaw)
@@ -88,10 +94,10 @@ def analytic_scene(arrays: WorldArrays, oz: float) -> AnalyticScene:
                  in enumerate(zip(arrays.cyl_center, arrays.cyl_radius, arrays.cyl_height))]
     return AnalyticScene(
         oz=float(oz),
-        aligned=_groups(aligned, ("gid", "x0", "x1", "y0", "y1", "h"), oz),
-        rotated=_groups(rotated, ("gid", "cx", "cy", "cos", "sin", "hx", "hy", "h"), oz),
-        cylinders=_groups(cylinders, ("gid", "cx", "cy", "r", "h"), oz),
-        num_geoms=1 + nb + len(cylinders))
+        aligned=_groups(aligned, ("gid", "x0", "x1", "y0", "y1", "h"), oz, jitter),
+        rotated=_groups(rotated, ("gid", "cx", "cy", "cos", "sin", "hx", "hy", "h"), oz, jitter),
+        cylinders=_groups(cylinders, ("gid", "cx", "cy", "r", "h"), oz, jitter),
+        num_geoms=1 + nb + len(cylinders) + moving)
 
 
 def _safe_recip(d):
@@ -140,21 +146,24 @@ class HitCode:
         return jnp.where(hit, t, jnp.inf), jnp.where(hit, gid, -1).astype(jnp.int32)
 
 
-def cast_analytic(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot):
-    """(t, gid) per ray for a camera at (ox, oy, scene.oz) with yaw (cos, sin).
+def cast_analytic(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot, oz=None, moving=None):
+    """(t, gid) per ray for a camera at (ox, oy, oz) with yaw (cos, sin).
 
     dirs_robot: (dx, dy, dz) robot-frame ray components, each of shape (P,) (constants in the
     env; XLA folds everything that depends on them alone).
-    ox, oy, cos, sin: scalars (vmap them for batches).
+    ox, oy, cos, sin: scalars (vmap them for batches). oz: scene.oz if None, else a (traced)
+    height within the scene's jitter of it. moving: None, or {"gid", "cx", "cy", "r", "h"}
+    (N, 1) columns of tall cylinders at traced positions (pedestrians).
     Returns t (P,) float32 (inf where nothing is hit) and gid (P,) int32.
     """
     code = HitCode(scene.num_geoms)
-    return code.decode(cast_analytic_key(scene, ox, oy, cos, sin, dirs_robot))
+    return code.decode(cast_analytic_key(scene, ox, oy, cos, sin, dirs_robot, oz, moving))
 
 
-def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot):
+def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot, oz=None, moving=None):
     """The packed `HitCode` key per ray (int32 (P,)); see `cast_analytic`."""
-    code, oz = HitCode(scene.num_geoms), scene.oz
+    code = HitCode(scene.num_geoms)
+    oz = scene.oz if oz is None else oz
     rx, ry, dz = (jnp.asarray(d, jnp.float32) for d in dirs_robot)
     dx = cos * rx - sin * ry            # (P,) world-frame ray directions
     dy = sin * rx + cos * ry
@@ -162,8 +171,11 @@ def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot):
     inf = jnp.float32(jnp.inf)
     key = jnp.broadcast_to(code.encode(-oz * iz, 0, down), dx.shape)  # the floor z = 0
 
-    def z_slab(tn, tf, h, tall: bool):
-        if tall:  # camera inside the z slab: upward rays may leave through the top
+    def z_slab(tn, tf, h, kind: str):
+        if kind == "mid":   # the camera may be above or below the top: the general slab
+            z0, z1 = -oz * iz, (h - oz) * iz
+            return jnp.maximum(tn, jnp.minimum(z0, z1)), jnp.minimum(tf, jnp.maximum(z0, z1))
+        if kind == "tall":  # camera inside the z slab: upward rays may leave through the top
             return tn, jnp.minimum(tf, jnp.where(iz > 0, (h - oz) * iz, inf))
         # camera above the box: only downward rays enter, through the top face
         return jnp.maximum(tn, jnp.where(down, (h - oz) * iz, inf)), tf
@@ -181,7 +193,7 @@ def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot):
         ix, iy = _safe_recip(dx), _safe_recip(dy)   # shared by all aligned boxes
     for kind, b in scene.aligned.items():
         tn, tf = slab_2d(b["x0"] - ox, b["x1"] - ox, b["y0"] - oy, b["y1"] - oy, ix, iy)
-        tn, tf = z_slab(tn, tf, b["h"], kind == "tall")
+        tn, tf = z_slab(tn, tf, b["h"], kind)
         key = jnp.minimum(key, nearest(tn, b["gid"], (tn <= tf) & (tn > 0)))
 
     for kind, b in scene.rotated.items():
@@ -190,13 +202,14 @@ def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot):
         py = -s * (ox - b["cx"]) + c * (oy - b["cy"])
         jx, jy = _safe_recip(c * dx + s * dy), _safe_recip(-s * dx + c * dy)
         tn, tf = slab_2d(-b["hx"] - px, b["hx"] - px, -b["hy"] - py, b["hy"] - py, jx, jy)
-        tn, tf = z_slab(tn, tf, b["h"], kind == "tall")
+        tn, tf = z_slab(tn, tf, b["h"], kind)
         key = jnp.minimum(key, nearest(tn, b["gid"], (tn <= tf) & (tn > 0)))
 
-    if scene.cylinders:
+    cylinders = list(scene.cylinders.items()) + ([("tall", moving)] if moving else [])
+    if cylinders:
         a = dx * dx + dy * dy
         inv_a = 1.0 / jnp.maximum(a, _EPS)
-    for kind, cy in scene.cylinders.items():
+    for kind, cy in cylinders:
         px, py, r, h = ox - cy["cx"], oy - cy["cy"], cy["r"], cy["h"]
         b_half = px * dx + py * dy
         disc = b_half * b_half - a * (px * px + py * py - r * r)
@@ -209,6 +222,8 @@ def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot):
         tt = (h - oz) * iz                                          # top cap plane
         qx, qy = px + tt * dx, py + tt * dy
         cap = down & (qx * qx + qy * qy <= r * r)
+        if kind == "mid":                                           # only from above
+            cap = cap & (oz > h)
         t = jnp.where(side, ts, jnp.where(cap, tt, inf))            # a side hit comes first
         key = jnp.minimum(key, nearest(t, cy["gid"], side | cap))
     return key
@@ -240,41 +255,68 @@ class Renderer:
     """
 
     def __init__(self, camera, arrays: WorldArrays, kind: str = "analytic", channels: int = 3,
-                 noise_std: float = 0.05, mjx_model: Any = None, robot_body: int = -1):
+                 noise_std: float = 0.05, mjx_model: Any = None, robot_body: int = -1,
+                 height_jitter: float = 0.0, moving: int = 0, moving_radius: float = 0.25,
+                 moving_height: float = 1.7):
         if kind not in RAYCASTERS:
             raise GTRLError(f"raycaster must be one of {RAYCASTERS}, got {kind!r}")
         if kind == "mjx" and mjx_model is None:
             raise GTRLError("the 'mjx' raycaster needs the world's mjx.Model")
         self.camera, self.kind, self.channels, self.noise_std = camera, kind, channels, noise_std
-        self.scene = analytic_scene(arrays, camera.mount_height)
+        self.scene = analytic_scene(arrays, camera.mount_height, height_jitter, moving)
+        self.moving = (moving, moving_radius, moving_height)
         self.tables = shading_tables(arrays)
         rays, self.mask = camera.rays()
+        theta, phi = camera.pixel_angles()
+        self.angles = (theta.reshape(-1), phi.reshape(-1))   # for randomised rays
         self.rays = tuple(np.ascontiguousarray(rays[:, i]) for i in range(3))
         self.mjx_model, self.robot_body = mjx_model, robot_body
 
-    def cast(self, pose, data=None):
-        """(t, gid, world-frame ray directions, camera origin) for a robot pose (x, y, yaw)."""
+    def moving_columns(self, xy):
+        """The caster's columns of the moving cylinders at xy (N, 2)."""
+        n, r, h = self.moving
+        first = self.scene.num_geoms - n
+        col = lambda v: jnp.full((n, 1), v, jnp.float32)
+        return {"gid": np.arange(first, first + n, dtype=np.int32)[:, None], "cx": xy[:, :1],
+                "cy": xy[:, 1:2], "r": col(r), "h": col(h)}
+
+    def cast(self, pose, data=None, look=None, moving_xy=None):
+        """(t, gid, world-frame ray directions, camera origin) for a robot pose (x, y, yaw);
+        `look` (an episode's randomisation) moves and turns the camera; `moving_xy` (N, 2):
+        where the moving cylinders (pedestrians) are."""
         c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-        oz = float(self.camera.mount_height)
         ox = pose[0] + self.camera.mount_forward * c
         oy = pose[1] + self.camera.mount_forward * s
-        rx, ry, rz = self.rays
+        if look is None:
+            rays, oz, traced_oz = self.rays, jnp.float32(self.camera.mount_height), None
+        else:
+            rays = camera_rays(*self.angles, look)
+            oz = traced_oz = look["camera_height"]
+        rx, ry, rz = rays
         dirs = (c * rx - s * ry, s * rx + c * ry, jnp.asarray(rz))
-        origin = jnp.stack([ox, oy, jnp.float32(oz)])
+        origin = jnp.stack([ox, oy, oz])
         if self.kind == "analytic":
-            t, gid = cast_analytic(self.scene, ox, oy, c, s, self.rays)
+            moving = None if moving_xy is None else self.moving_columns(moving_xy)
+            t, gid = cast_analytic(self.scene, ox, oy, c, s, rays, traced_oz, moving)
         else:
             if data is None:
                 raise GTRLError("the 'mjx' raycaster needs the env's mjx.Data")
             t, gid = cast_mjx(self.mjx_model, data, self.robot_body, origin, jnp.stack(dirs, -1))
         return t, gid, dirs, origin
 
-    def render(self, pose, key, data=None):
-        """uint8 (H, W, channels) frame seen from robot pose (x, y, yaw)."""
-        t, gid, dirs, origin = self.cast(pose, data)
-        rgb = shade(self.tables, origin, dirs, t, gid)
-        pixels = to_uint8(rgb, self.mask, key, self.noise_std, self.channels)
-        return pixels.reshape(self.camera.height, self.camera.width, self.channels)
+    def render(self, pose, key, data=None, look=None, moving=None):
+        """uint8 (H, W, channels) frame seen from robot pose (x, y, yaw); `look`: an episode's
+        domain randomisation (envs/randomization.py), None for the world as it is; `moving`:
+        (positions (N, 2), shading rows (N, 12)) of the pedestrians, or None."""
+        xy, rows = (None, None) if moving is None else moving
+        t, gid, dirs, origin = self.cast(pose, data, look, xy)
+        rgb = shade(self.tables, origin, dirs, t, gid, look, rows)
+        pixels = to_uint8(rgb, self.mask, key, self.noise_std, self.channels,
+                          None if look is None else look["noise_scale"])
+        frame = pixels.reshape(self.camera.height, self.camera.width, self.channels)
+        if look is not None:
+            frame = jnp.where(look["blur"] > 0, blur(frame), frame)
+        return frame
 
 
 def render_frame(renderer: Renderer, pose, key, data=None):

@@ -22,6 +22,7 @@ SKY_HORIZON = np.array([0.80, 0.85, 0.92])
 SKY_ZENITH = np.array([0.42, 0.58, 0.85])
 GREY_WEIGHTS = np.array([0.299, 0.587, 0.114])
 _FLOOR, _BOX, _CYL = 0.0, 1.0, 2.0
+CYLINDER = _CYL   # the kind column of a cylinder's row (envs/pedestrians.py adds such rows)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -45,16 +46,24 @@ def shading_tables(arrays: WorldArrays) -> ShadingTables:
                          float(arrays.floor_tile))
 
 
-def shade(tables: ShadingTables, origin, dirs, t, gid):
+def shade(tables: ShadingTables, origin, dirs, t, gid, look: dict | None = None, extra_rows=None):
     """Linear (r, g, b), each (P,) float32 in [0, 1], for rays dirs = (dx, dy, dz) from origin.
 
-    Everything is computed per pixel on (P,)-shaped arrays (no colour axis) so that XLA
-    evaluates the normal and light terms once per pixel, not once per channel."""
+    `look`: an episode's domain randomisation (envs/randomization.py: light, colours, floor
+    tile, exposure); None = the world's own looks. `extra_rows`: (N, 12) traced rows of moving
+    geoms (pedestrians) after the world's, gid G.. G+N-1. Everything is computed per pixel on
+    (P,)-shaped arrays (no colour axis) so that XLA evaluates the normal and light terms once
+    per pixel, not once per channel."""
     dx, dy, dz = dirs
     hit = gid >= 0
     tt = jnp.where(hit, t, 0.0)
     px, py, pz = origin[0] + tt * dx, origin[1] + tt * dy, origin[2] + tt * dz
-    row = jnp.asarray(tables.geoms)[jnp.maximum(gid, 0)]
+    table = jnp.asarray(tables.geoms)
+    if look is not None:
+        table = jnp.concatenate([table[:, :9], look["geom_rgb"]], axis=1)
+    if extra_rows is not None:
+        table = jnp.concatenate([table, extra_rows.astype(jnp.float32)])
+    row = table[jnp.maximum(gid, 0)]
     kind, cx, cy, c, s, hx, hy, h, r, red, green, blue = (row[..., i] for i in range(12))
 
     # box: the face whose plane the hit point is closest to, rotated back to the world
@@ -73,17 +82,26 @@ def shade(tables: ShadingTables, origin, dirs, t, gid):
     cyl_n = (jnp.where(top, 0.0, qx * inv), jnp.where(top, 0.0, qy * inv), jnp.where(top, 1.0, 0.0))
     is_box, is_cyl = kind == _BOX, kind == _CYL
     n = [jnp.where(is_box, b, jnp.where(is_cyl, cc, f)) for b, cc, f in zip(box_n, cyl_n, (0.0, 0.0, 1.0))]
-    light = (AMBIENT + DIFFUSE * (n[0] * LIGHT_DIR[0] + n[1] * LIGHT_DIR[1] + n[2] * LIGHT_DIR[2])) \
+    if look is None:
+        ambient, diffuse, ld, tile, floor_rgb = AMBIENT, DIFFUSE, LIGHT_DIR, tables.floor_tile, \
+            tables.floor_rgb
+    else:
+        ambient, diffuse, ld, tile, floor_rgb = look["ambient"], look["diffuse"], \
+            look["light_dir"], look["floor_tile"], look["floor_rgb"]
+    light = (ambient + diffuse * (n[0] * ld[0] + n[1] * ld[1] + n[2] * ld[2])) \
         / (1.0 + FALLOFF_PER_M * tt)
 
-    odd_tile = ((jnp.floor(px / tables.floor_tile) + jnp.floor(py / tables.floor_tile)) % 2) > 0.5
+    odd_tile = ((jnp.floor(px / tile) + jnp.floor(py / tile)) % 2) > 0.5
     on_floor = kind == _FLOOR
     up = jnp.clip(dz, 0.0, 1.0)
     out = []
     for ch, base in enumerate((red, green, blue)):
-        floor = jnp.where(odd_tile, tables.floor_rgb[1, ch], tables.floor_rgb[0, ch])
+        floor = jnp.where(odd_tile, floor_rgb[1, ch], floor_rgb[0, ch])
         sky = SKY_HORIZON[ch] * (1.0 - up) + SKY_ZENITH[ch] * up
-        out.append(jnp.where(hit, jnp.where(on_floor, floor, base) * light, sky).astype(jnp.float32))
+        c = jnp.where(hit, jnp.where(on_floor, floor, base) * light, sky).astype(jnp.float32)
+        if look is not None:                        # the episode's exposure curve
+            c = jnp.clip(c, 0.0, 1.0) ** look["gamma"]
+        out.append(c)
     return tuple(out)
 
 
@@ -116,9 +134,9 @@ def pixel_noise(key, num_pixels: int, channels: int, std: float):
     return jnp.stack([table[lv] for lv in noise_levels(key, num_pixels, channels)], axis=-1)
 
 
-def to_uint8(rgb, mask, key, noise_std: float, channels: int):
-    """(r, g, b) linear colour, each (P,) -> (P, channels) uint8 with Gaussian noise; black
-    outside the lens (also after noise).
+def to_uint8(rgb, mask, key, noise_std: float, channels: int, noise_scale=None):
+    """(r, g, b) linear colour, each (P,) -> (P, channels) uint8 with Gaussian noise of std
+    noise_std (times the traced `noise_scale` if given); black outside the lens (also after noise).
 
     The channels are packed into one uint32 per pixel and bit-cast to bytes: the pack is a
     per-pixel value, so XLA computes each pixel once even when the frame is used twice
@@ -129,6 +147,8 @@ def to_uint8(rgb, mask, key, noise_std: float, channels: int):
     num_pixels = rgb[0].shape[0]
     if noise_std > 0:
         table = jnp.asarray(gaussian_table(noise_std))
+        if noise_scale is not None:
+            table = table * noise_scale
         rgb = tuple(v + table[lv] for v, lv in zip(rgb, noise_levels(key, num_pixels, channels)))
     inside = np.asarray(mask)
     packed = jnp.zeros((num_pixels,), jnp.uint32)

@@ -31,8 +31,10 @@ def top_down_map(world, poses, height_px: int, numbers: bool = True):
     return img
 
 
-def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, with_map: bool):
-    """(PIL image, poses) of `count` frames from random free poses."""
+def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, with_map: bool,
+                same_pose: bool = False):
+    """(PIL image, poses) of `count` frames from random free poses (or all from the first one:
+    with domain randomisation on, its randomised looks side by side)."""
     import jax
     import numpy as np
     from PIL import Image, ImageDraw
@@ -41,6 +43,10 @@ def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int
     env = make_env(world_spec, config)
     keys = jax.random.split(jax.random.key(seed), count)
     states = jax.jit(jax.vmap(env.reset))(keys)
+    if same_pose:
+        first = jax.tree_util.tree_map(lambda x: x[0], states.info)
+        states = jax.jit(jax.vmap(env.reset_to, in_axes=(0, None, None)))(
+            keys, first["pose"], first["goal_xy"])
     c = config.channels
     frames = np.asarray(states.obs["image"][..., -c:])  # the newest frame of each stack
     if c == 1:
@@ -64,3 +70,56 @@ def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int
         out.paste(panel, (grid.width + 4, 0))
         grid = out
     return grid, poses
+
+
+def walk_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, every: int):
+    """(PIL image, poses): one episode driven by the privileged expert, the camera frame every
+    `every` steps, beside a map with the robot's poses and every pedestrian's track."""
+    import jax
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    from envs import make_env
+    from envs.expert import Expert
+    env = make_env(world_spec, config)
+    expert = Expert(env)
+    state = jax.jit(env.reset)(jax.random.key(seed))
+    field = jax.jit(expert.field)(state.info["goal_xy"])
+    act, step = jax.jit(expert.action), jax.jit(env.step)
+    frames, poses, tracks = [], [], []
+    for t in range(count * every):
+        if t % every == 0:
+            frames.append(np.asarray(state.obs["image"][..., -config.channels:]))
+            poses.append(np.asarray(state.info["pose"]))
+        if "peds" in state.info:
+            tracks.append(np.asarray(state.info["peds"]["xy"]))
+        if float(state.done):
+            break
+        state = step(state, act(field, state.info["pose"], state.info["goal_xy"],
+                                state.info.get("peds")))
+    if config.channels == 1:
+        frames = [np.repeat(f, 3, axis=-1) for f in frames]
+    h, w = frames[0].shape[0] * scale, frames[0].shape[1] * scale
+    rows, label = int(math.ceil(len(frames) / cols)), 12
+    grid = Image.new("RGB", (min(len(frames), cols) * w, rows * (h + label)), (255, 255, 255))
+    draw = ImageDraw.Draw(grid)
+    for i, frame in enumerate(frames):
+        x0, y0 = (i % cols) * w, (i // cols) * (h + label)
+        grid.paste(Image.fromarray(frame).resize((w, h), Image.NEAREST), (x0, y0 + label))
+        draw.text((x0 + 2, y0), f"{i}: step {i * every}", fill=(0, 0, 0))
+    panel = top_down_map(env.world, poses, grid.height)
+    if tracks:
+        pd = ImageDraw.Draw(panel)
+        xmin, _, _, ymax = env.world.bounds
+        s = grid.height / (env.world.bounds[3] - env.world.bounds[1])
+        px = lambda p: ((p[0] - xmin) * s, (ymax - p[1]) * s)
+        arr = np.stack(tracks)                               # (T, N, 2)
+        r = config.pedestrian_radius * s
+        for k in range(arr.shape[1]):
+            pd.line([px(p) for p in arr[:, k]], fill=(30, 90, 200), width=1)
+            x, y = px(arr[-1, k])
+            pd.ellipse([x - r, y - r, x + r, y + r], outline=(30, 90, 200), width=2)
+    out = Image.new("RGB", (grid.width + panel.width + 4, grid.height), (255, 255, 255))
+    out.paste(grid, (0, 0))
+    out.paste(panel, (grid.width + 4, 0))
+    return out, np.stack(poses)

@@ -61,13 +61,22 @@ def autoreset_step(env, state: State, action):
     pose = jnp.where(done, start, tr.pose)
     goal = jnp.where(done, goal, state.info["goal_xy"])
     data = base.data_at(start, tr.data, where=done)
-    obs = base.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=done)
+    dr = tr.dr                          # a new episode draws new looks and dynamics
+    if dr is not None:
+        dr = jax.tree_util.tree_map(lambda n, o: jnp.where(done, n, o),
+                                    base.draw_randomization(tr.key_reset), dr)
+    peds = tr.peds                      # and new pedestrians around its start
+    if peds is not None:
+        peds = jax.tree_util.tree_map(lambda n, o: jnp.where(done, n, o),
+                                      base.place_pedestrians(tr.key_reset, start), peds)
+    obs = base.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=done, look=dr,
+                       peds=peds)
     steps = jnp.where(done, 0, tr.steps)
     prev_dist = jnp.where(done, jnp.linalg.norm(goal - start[:2]), tr.dist)
     prev_omega = jnp.where(done, 0.0, tr.omega)
-    new = base.pack(state, tr, obs, data, pose, goal, steps, prev_dist, prev_omega)
+    new = base.pack(state, tr._replace(dr=dr, peds=peds), obs, data, pose, goal, steps, prev_dist, prev_omega)
     final = {"key": tr.key_noise, "pose": tr.pose, "goal_xy": state.info["goal_xy"],
-             "data": tr.data, "prev_image": state.obs["image"]}
+             "data": tr.data, "prev_image": state.obs["image"], "dr": tr.dr, "peds": tr.peds}
     return new, tr, final
 
 

@@ -29,8 +29,11 @@ def agent_indices(spec: str, seeds: int) -> list[int]:
     return agents
 
 
-def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json_path=None):
-    """Evaluate agents of a run's checkpoint; returns {"results", "table", "json_path"}."""
+def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json_path=None,
+                 env_overrides: dict | None = None):
+    """Evaluate agents of a run's checkpoint; returns {"results", "table", "json_path"}.
+    `env_overrides`: EnvConfig fields changed from the run's own (e.g. the domain
+    randomisation of envs.randomization.ranges(...), or pedestrians)."""
     from envs import make_env
     from gtrl_jax.networks import make_networks
     from train import train_config as tc
@@ -42,7 +45,11 @@ def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json
     ckpts.close()
     cfg = tc.from_dict(meta["config"])
     world = world or cfg.world
-    env = make_env(world, cfg.env)
+    env_cfg = cfg.env
+    if env_overrides:
+        from gtrl_common import dataclass_flags
+        env_cfg = dataclass_flags.replace(env_cfg, **env_overrides)
+    env = make_env(world, env_cfg)
     nets = make_networks(cfg.model, cfg.image_shape)
     results, labels = [], []
     for a in agent_indices(agents, cfg.seeds):
@@ -50,14 +57,15 @@ def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json
         res = protocol.evaluate(env, nets, agent_params, world, cfg.env.max_steps, cfg.env.dt,
                                 eval_seeds, episodes, fast_compile_options(cfg.fast_compile))
         res.update(agent=a, seed=cfg.seed + a, checkpoint_chunk=meta["chunk"],
-                   env_steps=meta["env_steps"])
+                   env_steps=meta["env_steps"], env_overrides=dict(env_overrides or {}))
         results.append(res)
         labels.append(f"agent {a} (seed {cfg.seed + a}), chunk {meta['chunk']}, "
                       f"{meta['env_steps']} env steps")
     if json_path is None:
         out_dir = pathlib.Path(run_dir) / "eval"
         out_dir.mkdir(exist_ok=True)
-        json_path = out_dir / f"{pathlib.Path(str(world)).stem}_chunk{meta['chunk']}.json"
+        tag = "_changed-env" if env_overrides else ""
+        json_path = out_dir / f"{pathlib.Path(str(world)).stem}{tag}_chunk{meta['chunk']}.json"
     protocol.write_json(json_path, {"run": str(run_dir), "agents": results})
     return {"results": results, "table": protocol.format_table(results, labels),
             "json_path": str(json_path)}

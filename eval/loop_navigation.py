@@ -164,7 +164,8 @@ def expert_policy(expert, route: LoopRoute):
 
     def policy(state):
         field = fields[jnp.minimum(state.info["leg"], last)]
-        return jax.vmap(expert.action)(field, state.info["pose"], state.info["goal_xy"])
+        return jax.vmap(expert.action)(field, state.info["pose"], state.info["goal_xy"],
+                                       state.info.get("peds"))
 
     return policy
 
@@ -242,7 +243,8 @@ def _loop_step(env, goals, leg_steps, radius, paths, state, clock, action):
     next_leg = leg + ended.astype(jnp.int32)
     goal = goals[jnp.minimum(next_leg, legs - 1)]
     data = env.data_at(pose, tr.data, where=carried)
-    obs = env.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=carried)
+    obs = env.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=carried, look=tr.dr,
+                      peds=tr.peds)
     nxt = env.pack(state, tr, obs, data, pose, goal, tr.steps, jnp.linalg.norm(goal - pose[:2]), tr.omega)
     nxt = nxt.replace(info={**nxt.info, "leg": next_leg})
     # a finished repetition keeps its last state, so nothing after its loop is ever counted

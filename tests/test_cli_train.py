@@ -1,4 +1,5 @@
 """`gtrl train` / `gtrl eval` command lines: presets, overrides, bad input -> one error line."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -85,7 +86,10 @@ def test_overrides_layer_over_presets():
 
 
 def test_presets_are_valid_and_paper_matches_reference():
-    assert set(tc.PRESETS) == {"paper", "fast", "smoke", "demo"}
+    assert set(tc.PRESETS) == {"paper", "fast", "smoke", "demo", "lab-crowd"}
+    crowd = tc.preset("lab-crowd")
+    assert crowd.env.pedestrians == 8 and crowd.world == "lab"
+    assert dataclasses.replace(crowd.env, pedestrians=0) == tc.preset("paper").env   # else the paper's
     p = tc.preset("paper")
     assert (p.num_envs, p.batch_size, p.buffer_size, p.actor_lr, p.critic_lr, p.alpha_lr,
             p.gamma, p.tau, p.updates_per_step, p.total_steps, p.init_alpha) == \

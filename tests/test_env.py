@@ -219,6 +219,7 @@ def test_vmap_and_auto_reset_draws_new_goals(sim):
     assert (np.asarray(env.clearance(np.asarray(poses)[2])) >= env.config.start_clearance - 1e-5).all()
 
 
+@pytest.mark.slow                        # the mjx caster's env compile (~6 s); test_raycast checks the casters
 def test_mjx_raycaster_env_matches_analytic_on_boxes():
     world = boxes_only(env_world())
     pose, goal = jnp.array([-4.0, -4.2, 0.4]), jnp.array([4.0, -4.2])

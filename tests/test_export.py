@@ -90,7 +90,10 @@ def _perturbed(params, key, qkv_gain):
     return jax.tree_util.tree_unflatten(tree, out)
 
 
-@pytest.mark.parametrize("variant", ["got", "got_tanh_gelu_1block", "vit_cls", "vit_mean_sincos"])
+@pytest.mark.parametrize("variant", [pytest.param("got", marks=pytest.mark.slow),   # ~9 s each
+                                     "got_tanh_gelu_1block",
+                                     pytest.param("vit_cls", marks=pytest.mark.slow),
+                                     "vit_mean_sincos"])
 def test_runtime_folds_hold_for_perturbed_weights(variant, tmp_path):
     """The runtime's weight folding (LayerNorm, centred residual stream, attention and MLP
     products) on weights far from init; gain 4 makes the logits large enough that the

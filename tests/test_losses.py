@@ -184,6 +184,7 @@ def _batch(key):
                  terminal=jnp.array([0.0, 1.0, 0.0, 0.0]))
 
 
+@pytest.mark.slow                        # two whole SAC-update compiles (~13 s)
 @pytest.mark.parametrize("two_passes, expected", [(False, 4), (True, 2)])
 def test_two_encoder_passes_per_update(two_passes, expected):
     """Shared layout: the reference update encodes 4 times (s' online for the next action, s'

@@ -195,6 +195,7 @@ def test_gtrl_info_json_and_table(capsys):
     assert "not divisible" in capsys.readouterr().err
 
 
+@pytest.mark.slow                        # a second (bfloat16) compile of the networks (~10 s)
 def test_bfloat16_compute_keeps_float32_params_and_tracks_float32():
     """--model.dtype bfloat16: bf16 matmuls and MLP activation, float32 parameters and outputs;
     the actions follow the float32 model to bf16 precision, and an export runs in float32."""

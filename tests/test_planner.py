@@ -198,6 +198,7 @@ def test_dwa_goes_around_a_wall_between_robot_and_goal(env, planner, step):
     assert float(env.clearance(jnp.asarray(path)).min()) >= env.config.collision_margin
 
 
+@pytest.mark.slow                        # compiles the whole planner command (~17 s)
 def test_action_is_the_normalised_inverse_of_env_command(env, planner):
     state = env.reset_to(jax.random.PRNGKey(0), jnp.array([-3.5, -1.0, 0.3]), jnp.array([-1.2, 3.0]))
     pstate = planner.init(state)

@@ -56,10 +56,24 @@ def mixed():
 
 @pytest.mark.parametrize("oz", [0.5, 1.3, 0.28])
 def test_analytic_caster_matches_mj_ray(mixed, oz):
+    scene = analytic_scene(world_arrays(mixed[0]), oz)
+    _compare_with_mj_ray(mixed, oz, lambda ox, oy, c, s, dirs: cast_analytic(scene, ox, oy, c, s, dirs))
+
+
+@pytest.mark.parametrize("oz", [0.28, 0.5, 1.3])
+def test_analytic_caster_at_a_randomised_camera_height_matches_mj_ray(mixed, oz):
+    """Domain randomisation casts with a traced camera height within the scene's jitter:
+    primitives whose top it may be above or below take the general slab ("mid" groups)."""
+    scene = analytic_scene(world_arrays(mixed[0]), 0.8, jitter=0.6)
+    assert any("mid" in g for g in (scene.aligned, scene.rotated, scene.cylinders))
+    _compare_with_mj_ray(mixed, oz, lambda ox, oy, c, s, dirs: cast_analytic(
+        scene, ox, oy, c, s, dirs, jnp.float32(oz)))
+
+
+def _compare_with_mj_ray(mixed, oz, cast_fn):
     world, mj_model, _, robot_body = mixed
-    scene = analytic_scene(world_arrays(world), oz)
     rng = np.random.default_rng(int(oz * 10))
-    cast = jax.jit(lambda ox, oy, c, s, dirs: cast_analytic(scene, ox, oy, c, s, dirs))
+    cast = jax.jit(cast_fn)
     hits = set()
     for ox, oy in _random_origins(world, rng, N_ORIGINS):
         dirs_world = rng.normal(size=(N_RAYS, 3))

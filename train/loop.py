@@ -65,7 +65,7 @@ def final_observation(env, final):
     """The observation the ended episode would have shown next (its true s_T)."""
     base = env.unwrapped
     return base.observe(final["key"], final["pose"], final["goal_xy"], final["data"],
-                        final["prev_image"])
+                        final["prev_image"], look=final["dr"], peds=final["peds"])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -224,6 +224,8 @@ def _presets() -> dict[str, TrainConfig]:
                         num_envs=16, total_steps=40_000, chunk_steps=2_048, buffer_size=20_000,
                         batch_size=128, updates_per_step=2, learning_starts=512,
                         random_steps=1_024, gamma=0.99, checkpoint_every=5),
+        # the paper's setting in the lab with 8 pedestrians walking it (envs/pedestrians.py)
+        "lab-crowd": _preset("lab", dict(pedestrians=8), {}),
     }
 
 

@@ -4,6 +4,7 @@
     gtrl bench-env --n-envs 1 64 1024 4096 --sizes 160x120 80x60 --raycasters analytic mjx \\
         --breakdown --json bench/env_throughput.json                # the full benchmark
     gtrl bench-env --set physics_substeps=2 image_noise_std=0       # EnvConfig overrides
+    gtrl bench-env --randomize --set pedestrians=8                   # the cost of DR and a crowd
 
 Each row jit-compiles `--steps` auto-reset steps of N vmapped envs with random actions in one
 lax.scan, runs it once to compile, then keeps the best of `--repeats` timed runs (eval/throughput.py).
@@ -37,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the remaining rows once this much wall time has passed")
     parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                         help="EnvConfig overrides, e.g. --set physics_substeps=2 image_noise_std=0")
+    parser.add_argument("--randomize", nargs="?", const="training", default=None,
+                        choices=("training", "held-out"),
+                        help="with domain randomisation (envs/randomization.py's ranges)")
     parser.add_argument("--json", default=None, help="also write the results as JSON here")
 
 
@@ -46,6 +50,9 @@ def run(args) -> int:
         raise GTRLError("--n-envs, --steps and --repeats must be >= 1")
     sizes = [parse_size(s) for s in args.sizes]
     config = dict(parse_override(item) for item in args.set)
+    if args.randomize:
+        from envs.randomization import ranges
+        config = {**ranges(args.randomize), **config}
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     print(format_table([]).splitlines()[0], flush=True)

@@ -3,6 +3,8 @@
     gtrl eval --run runs/paper                       # newest checkpoint, the run's world
     gtrl eval --checkpoint runs/paper/checkpoints/49 --world office
     gtrl eval --run runs/demo --eval-seeds 5 --episodes 20 --json out.json
+    gtrl eval --run runs/dr --randomize held-out     # wider randomisation than training saw
+    gtrl eval --run runs/demo --pedestrians 8        # the same policy among 8 pedestrians
 
 Prints a table per agent (per evaluation seed, then mean ± std) and writes JSON
 (default RUN/eval/<world>_chunk<N>.json).
@@ -28,6 +30,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--episodes", type=int, default=50, help="episodes per evaluation seed")
     parser.add_argument("--agents", default="all",
                         help="comma-separated agent (training seed) indices, or 'all'")
+    parser.add_argument("--randomize", default=None, choices=("off", "training", "held-out"),
+                        help="domain randomisation of the evaluation env (default: the run's "
+                             "own): off, the training ranges or the wider held-out ranges")
+    parser.add_argument("--pedestrians", type=int, default=None,
+                        help="pedestrians in the evaluation env (default: the run's own)")
     parser.add_argument("--json", default=None, help="where to write the JSON results")
 
 
@@ -52,8 +59,14 @@ def run(args) -> int:
     from eval.evaluate import evaluate_run
 
     run_dir, chunk = checkpoint_source(args)
+    changes = {}
+    if args.randomize is not None:
+        from envs.randomization import ranges
+        changes.update(ranges(args.randomize))
+    if args.pedestrians is not None:
+        changes["pedestrians"] = args.pedestrians
     results = evaluate_run(run_dir, chunk, args.world, args.eval_seeds, args.episodes,
-                           args.agents, args.json)
+                           args.agents, args.json, changes)
     print(results["table"])
     print(f"gtrl eval: wrote {results['json_path']}")
     return 0

@@ -4,6 +4,7 @@
     gtrl train --preset smoke --out /tmp/smoke --env.image-width 32 --model.blocks 2
     gtrl train --out runs/paper --resume [--total-steps 200000]
     gtrl train --preset paper --out runs/ft --init pretrained.npz   # DIL encoder + actor
+    gtrl train --preset demo --out runs/dr --randomize --env.dr-hue 0.15   # domain randomisation
 
 RUN/ holds config.json (the resolved TrainConfig), metrics.csv, metrics_per_seed.csv, tb/,
 learning_curve.png and checkpoints/ (see train/run.py, train/run_log.py, train/checkpoint.py).
@@ -38,6 +39,10 @@ def add_arguments(parser) -> None:
                              "imitation pre-training) whose model config matches this run's")
     parser.add_argument("--stop-after", type=int, default=None, metavar="CHUNKS",
                         help="stop after this many chunks (the run stays resumable)")
+    parser.add_argument("--randomize", nargs="?", const="training", default=None,
+                        choices=("training", "held-out"),
+                        help="domain randomisation with envs/randomization.py's training (or "
+                             "held-out) ranges; --env.dr-* flags override single ranges")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved configuration (preset + flags) as JSON and exit "
                              "without creating anything")
@@ -60,6 +65,9 @@ def resolve(args):
     train_kw.pop("env", None)
     train_kw.pop("model", None)
     env_kw = dataclass_flags.overrides(args, EnvConfig, prefix="env.")
+    if getattr(args, "randomize", None):
+        from envs.randomization import ranges
+        env_kw = {**ranges(args.randomize), **env_kw}
     model_kw = dataclass_flags.overrides(args, ModelConfig, prefix="model.")
     if args.resume:
         if args.init:

@@ -1,0 +1,190 @@
+"""Domain randomisation (envs/randomization.py): off by default and then the plain program;
+every draw reproducible from its key and inside its ranges; HSV against colorsys; identity
+ranges render the plain frame; frame drops, latency and speed factors do what they say; the
+robot is never inside an obstacle; `gtrl render --randomize` writes its grid."""
+import colorsys
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import make_env, randomization
+from envs.env_config import EnvConfig
+from envs.wrappers import AutoReset
+from gtrl_common.errors import GTRLError
+
+SMALL = dict(image_width=16, image_height=12)
+
+
+def test_off_by_default_and_in_the_presets():
+    from train import train_config as tc
+    assert not EnvConfig().randomized
+    for name in ("paper", "demo", "smoke"):
+        assert not tc.preset(name).env.randomized
+    env = make_env("lab", **SMALL)
+    assert "dr" not in jax.jit(env.reset)(jax.random.key(0)).info
+    assert EnvConfig(**randomization.training_ranges()).randomized
+    assert EnvConfig(**randomization.held_out_ranges()).randomized
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("dr_gamma", (1.2, 0.8), "low <= high"), ("dr_v_scale", (0.9,), "range"),
+    ("dr_blur_p", 1.5, "probability"), ("dr_hue", 0.7, "half the colour circle"),
+    ("dr_camera_height", 0.48, "above the floor"), ("dr_fov_scale", (1.0, 1.7), "< 360"),
+    ("dr_camera_pitch_deg", 50.0, "45 degrees")])
+def test_bad_ranges_are_one_clear_error(field, value, message):
+    with pytest.raises(GTRLError, match=message):
+        EnvConfig(**{field: value})
+
+
+def test_hsv_matches_colorsys():
+    rng = np.random.default_rng(0)
+    rgb = np.concatenate([rng.uniform(0, 1, (200, 3)), np.eye(3), [[0.5, 0.5, 0.5], [0, 0, 0]]])
+    h, s, v = (np.asarray(x) for x in randomization.rgb_to_hsv(jnp.asarray(rgb, jnp.float32)))
+    ref = np.array([colorsys.rgb_to_hsv(*c) for c in rgb])
+    np.testing.assert_allclose(np.stack([h, s, v], 1), ref, atol=1e-5)
+    back = np.asarray(randomization.hsv_to_rgb(*(jnp.asarray(ref[:, i], jnp.float32) for i in range(3))))
+    np.testing.assert_allclose(back, np.array([colorsys.hsv_to_rgb(*c) for c in ref]), atol=1e-5)
+    np.testing.assert_allclose(back, rgb, atol=1e-5)
+
+
+def test_every_draw_is_reproducible_and_inside_its_ranges():
+    cfg = EnvConfig(**randomization.training_ranges())
+    env = make_env("lab", cfg)
+    tables = env.renderer.tables
+    draw = jax.jit(jax.vmap(lambda k: randomization.draw(k, cfg, tables)))
+    keys = jax.random.split(jax.random.key(5), 512)
+    a, b = draw(keys), draw(keys)
+    for name in a:
+        np.testing.assert_array_equal(np.asarray(a[name]), np.asarray(b[name]))
+    other = draw(jax.random.split(jax.random.key(6), 512))
+    assert not np.array_equal(np.asarray(a["gamma"]), np.asarray(other["gamma"]))
+    d = {k: np.asarray(v, np.float64) for k, v in a.items()}
+
+    def within(x, lo, hi):
+        assert x.min() >= lo - 1e-6 and x.max() <= hi + 1e-6, (x.min(), x.max(), lo, hi)
+        assert x.max() - x.min() > 0.5 * (hi - lo)     # the draws cover the range
+
+    from envs import shading
+    within(d["diffuse"] / shading.DIFFUSE, *cfg.dr_light_intensity)
+    within(d["ambient"] / shading.AMBIENT, *cfg.dr_ambient)
+    within(d["gamma"], *cfg.dr_gamma)
+    within(d["floor_tile"] / tables.floor_tile, *cfg.dr_floor_tile)
+    within(d["camera_height"], cfg.camera_height - cfg.dr_camera_height,
+           cfg.camera_height + cfg.dr_camera_height)
+    for name, deg in (("camera_pitch", cfg.dr_camera_pitch_deg), ("camera_yaw", cfg.dr_camera_yaw_deg)):
+        within(d[name], -math.radians(deg), math.radians(deg))
+    within(d["fov_scale"], *cfg.dr_fov_scale)
+    within(d["noise_scale"], *cfg.dr_noise_scale)
+    within(d["v_scale"], *cfg.dr_v_scale)
+    within(d["omega_scale"], *cfg.dr_omega_scale)
+    assert abs(d["blur"].mean() - cfg.dr_blur_p) < 0.06 and set(np.unique(d["blur"])) <= {0.0, 1.0}
+    np.testing.assert_allclose(np.linalg.norm(d["light_dir"], axis=1), 1.0, atol=1e-5)
+    az0 = math.atan2(shading.LIGHT_DIR[1], shading.LIGHT_DIR[0])
+    az = np.arctan2(d["light_dir"][:, 1], d["light_dir"][:, 0])
+    within(az, az0 - math.radians(cfg.dr_light_deg), az0 + math.radians(cfg.dr_light_deg))
+    assert (d["light_dir"][:, 2] >= math.sin(math.radians(10)) - 1e-6).all()
+    # colours: in [0, 1]; the hue of every saturated primitive moved by at most dr_hue
+    rgb = d["geom_rgb"]
+    assert rgb.min() >= 0 and rgb.max() <= 1 and d["floor_rgb"].min() >= 0
+    np.testing.assert_array_equal(rgb[:, 0], np.broadcast_to(tables.geoms[0, 9:12], rgb[:, 0].shape))
+    base = tables.geoms[1:, 9:12]
+    for g in np.flatnonzero(np.ptp(base, axis=1) > 0.1)[:5]:
+        h0 = colorsys.rgb_to_hsv(*base[g])[0]
+        h = np.array([colorsys.rgb_to_hsv(*c)[0] for c in rgb[:, g + 1]])
+        shift = (h - h0 + 0.5) % 1.0 - 0.5
+        assert np.abs(shift).max() <= cfg.dr_hue + 1e-4 and np.abs(shift).max() > 0.5 * cfg.dr_hue
+
+
+def test_identity_ranges_render_the_plain_frame():
+    """A randomised env whose draws are all identities (only a zero-effect coin is on) renders
+    what the plain env renders: the randomised path is the plain one plus its factors."""
+    plain = make_env("lab", image_width=32, image_height=24)
+    same = make_env("lab", image_width=32, image_height=24, dr_latency_p=1e-12)
+    assert same.config.randomized
+    key, pose, goal = jax.random.key(2), jnp.array([-5.0, -2.3, 0.4]), jnp.array([3.0, 3.0])
+    a = np.asarray(jax.jit(plain.reset_to)(key, pose, goal).obs["image"], np.int32)
+    b = np.asarray(jax.jit(same.reset_to)(key, pose, goal).obs["image"], np.int32)
+    assert np.abs(a - b).max() <= 1 and (a != b).mean() < 0.01   # float32 rays vs float64 ones
+
+
+def _rollout(env, key, actions, pose=None, goal=None):
+    step = jax.jit(env.step)
+    state = (jax.jit(env.reset)(key) if pose is None else
+             jax.jit(env.reset_to)(key, jnp.asarray(pose), jnp.asarray(goal)))
+    states = [state]
+    for a in actions:
+        states.append(step(states[-1], jnp.asarray(a, jnp.float32)))
+    return states
+
+
+@pytest.mark.slow                        # three env programs (~35 s)
+def test_frame_drops_latency_and_speed_factors():
+    pose, goal = [-4.0, -2.3, 0.0], [4.0, -2.3]
+    # every frame dropped: the newest frame never changes after the first
+    env = make_env("lab", **SMALL, dr_frame_drop_p=1.0)
+    s = _rollout(env, jax.random.key(0), [[1.0, 0.0]] * 3, pose, goal)
+    first = np.asarray(s[0].obs["image"][..., -3:])
+    for st in s[1:]:
+        np.testing.assert_array_equal(np.asarray(st.obs["image"][..., -3:]), first)
+    # every command one step late: the first step applies "at rest", the next the first command
+    env = make_env("lab", **SMALL, dr_latency_p=1.0)
+    s = _rollout(env, jax.random.key(0), [[1.0, 0.0], [-1.0, 0.0]], pose, goal)
+    x = [float(st.info["pose"][0]) for st in s]
+    assert x[1] == pytest.approx(x[0], abs=1e-6)
+    assert x[2] - x[1] == pytest.approx(env.config.v_max * env.config.dt, rel=0.02)
+    # half the speed, exactly
+    env = make_env("lab", **SMALL, dr_v_scale=(0.5, 0.5))
+    s = _rollout(env, jax.random.key(0), [[0.0, 0.0]], pose, goal)
+    assert float(s[1].info["pose"][0] - s[0].info["pose"][0]) == pytest.approx(0.25 * 0.2, rel=1e-3)
+
+
+@pytest.mark.slow                        # 400 randomised steps of 8 envs
+def test_randomised_robot_is_never_inside_an_obstacle_and_episodes_redraw():
+    env = make_env("lab", **SMALL, **randomization.held_out_ranges(), max_steps=40)
+    auto = AutoReset(env)
+    n = 8
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(4), n))
+
+    @jax.jit
+    def run(state, key):
+        def body(st, k):
+            a = jax.random.uniform(k, (n, 2), minval=-1.0, maxval=1.0).at[:, 0].add(0.8)
+            st = jax.vmap(auto.step)(st, jnp.clip(a, -1, 1))
+            return st, (st.info["pose"], st.info["dr"]["gamma"], st.done)
+        return jax.lax.scan(body, state, jax.random.split(key, 400))
+
+    _, (poses, gamma, done) = run(state, jax.random.key(9))
+    poses, gamma, done = np.asarray(poses), np.asarray(gamma), np.asarray(done)
+    clear = np.asarray(env.clearance(jnp.asarray(poses.reshape(-1, 3))))
+    assert clear.min() >= env.config.collision_margin - 1e-5
+    assert done.sum() > n                                  # episodes ended and restarted ...
+    changed = (gamma[1:] != gamma[:-1])
+    assert changed.any() and not changed[~(done[1:] > 0)].any()   # ... and only they redrew
+
+
+@pytest.mark.slow                        # a render compile through the CLI (~13 s)
+def test_render_randomize_writes_a_grid(tmp_path):
+    from train import cli
+    out = tmp_path / "dr.png"
+    assert cli.main(["render", "--randomize", "--same-pose", "--count", "2", "--width", "16",
+                     "--height", "12", "--out", str(out), "--no-map"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_train_randomize_flag_resolves_the_ranges(tmp_path, capsys):
+    import json
+
+    from train import cli
+    assert cli.main(["train", "--preset", "smoke", "--out", str(tmp_path / "r"), "--randomize",
+                     "--env.dr-hue", "0.15", "--print-config"]) == 0
+    env = json.loads(capsys.readouterr().out)["env"]
+    ranges = randomization.training_ranges()
+    assert env["dr_hue"] == 0.15 and tuple(env["dr_gamma"]) == ranges["dr_gamma"]
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(GTRLError, match="unknown randomisation"):
+        randomization.ranges("wild")
+    off = EnvConfig(**randomization.ranges("off"))
+    assert not off.randomized
