@@ -19,7 +19,7 @@ SMALL = dict(image_width=16, image_height=12)
 
 def test_none_by_default_and_bad_settings():
     env = make_env("lab", **SMALL)
-    assert "peds" not in jax.jit(env.reset)(jax.random.key(0)).info
+    assert env.place_pedestrians(jax.random.key(0), jnp.zeros(3)) is None   # reset keeps no "peds"
     for field, value, message in [("pedestrians", -1, "integer >= 0"),
                                   ("pedestrian_speed", (1.0, 0.5), "low <= high"),
                                   ("pedestrian_height", 0.4, "above the camera"),

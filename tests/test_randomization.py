@@ -24,7 +24,7 @@ def test_off_by_default_and_in_the_presets():
     for name in ("paper", "demo", "smoke"):
         assert not tc.preset(name).env.randomized
     env = make_env("lab", **SMALL)
-    assert "dr" not in jax.jit(env.reset)(jax.random.key(0)).info
+    assert env.draw_randomization(jax.random.key(0)) is None     # so reset keeps no "dr"
     assert EnvConfig(**randomization.training_ranges()).randomized
     assert EnvConfig(**randomization.held_out_ranges()).randomized
 

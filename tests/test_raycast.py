@@ -60,7 +60,8 @@ def test_analytic_caster_matches_mj_ray(mixed, oz):
     _compare_with_mj_ray(mixed, oz, lambda ox, oy, c, s, dirs: cast_analytic(scene, ox, oy, c, s, dirs))
 
 
-@pytest.mark.parametrize("oz", [0.28, 0.5, 1.3])
+@pytest.mark.parametrize("oz", [0.28, pytest.param(0.5, marks=pytest.mark.slow),
+                                pytest.param(1.3, marks=pytest.mark.slow)])
 def test_analytic_caster_at_a_randomised_camera_height_matches_mj_ray(mixed, oz):
     """Domain randomisation casts with a traced camera height within the scene's jitter:
     primitives whose top it may be above or below take the general slab ("mid" groups)."""
@@ -167,6 +168,10 @@ def test_renderer_output_dtype_and_no_nans(mixed):
     r = Renderer(cam, world_arrays(world), channels=1, noise_std=0.05)
     img = jax.jit(r.render)(jnp.array([0.0, 0.0, 0.3]), jax.random.key(0))
     assert img.shape == (24, 32, 1) and img.dtype == jnp.uint8
-    t, gid, dirs, origin = r.cast(jnp.array([0.0, 0.0, 0.3]))
-    rgb = shade(r.tables, origin, dirs, t, gid)
+
+    def shaded(pose):                   # jitted: run eagerly, every op would compile on its own
+        t, gid, dirs, origin = r.cast(pose)
+        return shade(r.tables, origin, dirs, t, gid)
+
+    rgb = jax.jit(shaded)(jnp.array([0.0, 0.0, 0.3]))
     assert np.isfinite(np.asarray(rgb)).all()

@@ -116,6 +116,7 @@ def test_episode_boundary_stacks_repeat_first_frame():
         np.testing.assert_array_equal(img[..., k * C:(k + 1) * C], img[..., :C])
 
 
+@pytest.mark.slow                        # a statistical test: many sampling calls (~8 s)
 def test_uniform_sampling_frequencies():
     state, records = _run(2, 20, 30, 0.1, seed=5)
     n = int(replay.size(state))
