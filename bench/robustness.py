@@ -6,6 +6,7 @@ Each variant is trained exactly as `gtrl study`'s GTRL method (expert demonstrat
   plain   the lab as it is
   dr      with envs/randomization.py's training ranges (demonstrations too)
   crowd   with 8 pedestrians walking the lab (envs/pedestrians.py; the expert's look-ahead)
+  dr_layout  dr, and each piece of furniture absent from an episode with probability 0.15
 Every agent is then evaluated, unchanged, on the fixed evaluation sets of
   lab            the plain lab
   lab_held_out   a randomised lab with the wider held-out ranges that no training saw
@@ -27,7 +28,8 @@ import time
 
 def variants() -> dict:
     from envs.randomization import training_ranges
-    return {"plain": {}, "dr": training_ranges(), "crowd": {"pedestrians": 8}}
+    return {"plain": {}, "dr": training_ranges(), "crowd": {"pedestrians": 8},
+            "dr_layout": {**training_ranges(), "dr_remove_p": 0.15}}
 
 
 def tests() -> dict:

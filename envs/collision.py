@@ -83,11 +83,16 @@ def point_clearance(arrays: WorldArrays, x, y, xp=jnp):
     return d
 
 
-def footprint_clearance(arrays: WorldArrays, pose, length: float, width: float, xp=jnp):
+def footprint_clearance(arrays: WorldArrays, pose, length: float, width: float, xp=jnp,
+                        present=None):
     """Clearance of the robot footprint at pose (..., 3) = (x, y, yaw) to the whole world.
 
     Positive: exact distance to the nearest obstacle or bound edge; <= 0: overlapping.
+    `present`: None, or a (1 + nb + nc,) mask by geom id (domain randomisation's removed
+    primitives are 0: they do not count).
     """
+    absent = (lambda ids: 0.0) if present is None else \
+        (lambda ids: xp.where(xp.asarray(present)[ids] > 0, 0.0, xp.inf))
     pose = xp.asarray(pose)
     x, y, yaw = pose[..., 0], pose[..., 1], pose[..., 2]
     c, s = xp.cos(yaw), xp.sin(yaw)
@@ -101,10 +106,13 @@ def footprint_clearance(arrays: WorldArrays, pose, length: float, width: float, 
     if len(arrays.box_yaw):
         boxes = (arrays.box_center[:, 0], arrays.box_center[:, 1], np.cos(arrays.box_yaw),
                  np.sin(arrays.box_yaw), arrays.box_half[:, 0], arrays.box_half[:, 1])
-        d = xp.minimum(d, rect_rect_clearance(foot, boxes, xp=xp).min(axis=-1))
+        nb = len(arrays.box_yaw)
+        d = xp.minimum(d, (rect_rect_clearance(foot, boxes, xp=xp)
+                           + absent(np.arange(1, 1 + nb))).min(axis=-1))
     if len(arrays.cyl_radius):
+        nb, nc = len(arrays.box_yaw), len(arrays.cyl_radius)
         sdf = rect_point_sdf(arrays.cyl_center[:, 0], arrays.cyl_center[:, 1], *foot, xp=xp)
-        d = xp.minimum(d, (sdf - arrays.cyl_radius).min(axis=-1))
+        d = xp.minimum(d, (sdf - arrays.cyl_radius + absent(np.arange(1 + nb, 1 + nb + nc))).min(axis=-1))
     return d
 
 

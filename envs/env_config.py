@@ -115,6 +115,8 @@ class EnvConfig:
     """Probability that an episode's frames are blurred (a 2x2 box filter)."""
     dr_frame_drop_p: float = 0.0
     """Probability per step that the camera repeats its previous frame."""
+    dr_remove_p: float = 0.0
+    """Probability that each primitive not named wall* is absent from an episode (seen and felt)."""
     dr_v_scale: tuple[float, float] = (1.0, 1.0)
     """Range of the factor on the commanded linear speed (the robot's true v_max)."""
     dr_omega_scale: tuple[float, float] = (1.0, 1.0)
@@ -208,7 +210,7 @@ class EnvConfig:
         for name in ("dr_light_deg", "dr_hue", "dr_camera_height", "dr_camera_pitch_deg",
                      "dr_camera_yaw_deg"):
             number(name, 0.0)
-        for name in ("dr_blur_p", "dr_frame_drop_p", "dr_latency_p"):
+        for name in ("dr_blur_p", "dr_frame_drop_p", "dr_latency_p", "dr_remove_p"):
             number(name, 0.0)
             check(getattr(self, name) <= 1.0, f"EnvConfig.{name} is a probability (<= 1), "
                                                f"got {getattr(self, name)!r}")

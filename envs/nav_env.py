@@ -177,7 +177,8 @@ class NavEnv:
             info["dr"] = dr
         if peds is not None:
             info["peds"] = peds
-        metrics = {"distance": dist, "clearance": self.clearance(pose, peds),
+        metrics = {"distance": dist, "clearance": self.clearance(
+                       pose, peds, None if dr is None else dr.get("present")),
                    "r_h": zero, "r_a": zero, "r_g": zero, "r_c": zero, "r_s": zero}
         return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
@@ -194,14 +195,18 @@ class NavEnv:
         when it is off."""
         if not self.config.randomized:
             return None
+        removable = [False] + [not b.name.startswith("wall") for b in self.world.boxes] + \
+            [not c.name.startswith("wall") for c in self.world.cylinders]
         return randomization.draw(jax.random.fold_in(key, randomization.DR_SALT), self.config,
-                                  self.renderer.tables)
+                                  self.renderer.tables, removable)
 
-    def clearance(self, pose, peds=None):
+    def clearance(self, pose, peds=None, present=None):
         """Footprint clearance (m) at pose (..., 3): exact distance, <= 0 when overlapping;
-        with `peds` (state.info["peds"], one pose) to the pedestrians too."""
+        with `peds` (state.info["peds"], one pose) to the pedestrians too; `present`: the
+        episode's primitives (domain randomisation may remove some), None = all."""
         cfg = self.config
-        clear = footprint_clearance(self.arrays, pose, cfg.footprint_length, cfg.footprint_width)
+        clear = footprint_clearance(self.arrays, pose, cfg.footprint_length, cfg.footprint_width,
+                                    present=present)
         if peds is None:
             return clear
         return jnp.minimum(clear, pedestrians.footprint_clearance(
@@ -244,7 +249,7 @@ class NavEnv:
                 image = jnp.where(first, repeated, image)
         return {"image": image, "goal": goal_state(pose, goal, cfg.lambda_goal)}
 
-    def physics(self, data, v, omega, peds=None):
+    def physics(self, data, v, omega, peds=None, present=None):
         """physics_substeps mjx.steps, stopping at the last clear substep. -> (data, collided, clearance).
 
         A halted robot keeps its last clear qpos with qvel = 0 (its derived fields stay those
@@ -258,7 +263,7 @@ class NavEnv:
             yaw = d.qpos[2]
             ctrl = jnp.stack([v * jnp.cos(yaw), v * jnp.sin(yaw), omega]).astype(jnp.float32)
             nd = mjx.step(model, d.replace(ctrl=ctrl))
-            new_clear = self.clearance(nd.qpos, peds)
+            new_clear = self.clearance(nd.qpos, peds, present)
             hit = ~stopped & (new_clear < cfg.collision_margin)
             halt = stopped | hit
             # halted: keep the last clear pose at rest (state variables only, see data_at)
@@ -266,7 +271,7 @@ class NavEnv:
                            time=jnp.where(halt, d.time, nd.time))
             return (d, halt, jnp.where(halt, clear, new_clear)), None
 
-        clear0 = self.clearance(data.qpos, peds)
+        clear0 = self.clearance(data.qpos, peds, present)
         stopped0 = jnp.bool_(False) if peds is None else clear0 < cfg.collision_margin
         init = (data, stopped0, clear0)
         # unrolled: a short device-side while loop would sync with the host every substep on GPU
@@ -291,7 +296,8 @@ class NavEnv:
         if peds is not None:                # pedestrians move first, then the robot
             peds = pedestrians.walk(jax.random.fold_in(k_noise, pedestrians.PED_SALT), peds,
                                     self.sampler, self.arrays, cfg, state.pipeline_state.qpos[:2])
-        data, collision, clear = self.physics(state.pipeline_state, v, omega, peds)
+        present = None if dr is None else dr.get("present")
+        data, collision, clear = self.physics(state.pipeline_state, v, omega, peds, present)
         q = data.qpos
         pose = jnp.stack([q[0], q[1], wrap_angle(q[2])])
         dist = jnp.linalg.norm(info["goal_xy"] - pose[:2])

@@ -13,8 +13,11 @@ every episode draws an `Episode` dict at reset, per env, from a key folded out o
   spans the image width), a factor on the pixel noise, 2x2 box blur with probability
   `dr_blur_p`; per step, the previous frame repeated with probability `dr_frame_drop_p`;
 - dynamics: factors on the commanded v and omega; per step, the previous command applied
-  instead of the new one with probability `dr_latency_p` (a one-step latency).
-The layout (obstacle positions) is not randomised here: use the procedural worlds for that.
+  instead of the new one with probability `dr_latency_p` (a one-step latency);
+- layout: each primitive not named wall* absent with probability `dr_remove_p` (invisible to
+  the caster and to the collision checks; the episode sampler and the expert plan around the
+  full world, which stays valid: removing obstacles only frees space).
+Obstacles are not moved or added (the procedural worlds vary layouts between runs).
 `training_ranges()` and `held_out_ranges()` are the two sets of ranges the project trains and
 tests with (the held-out one lies outside the training one wherever it can).
 """
@@ -64,8 +67,9 @@ def ranges(name: str) -> dict:
     return {**off, **table[name]()}
 
 
-def draw(key, cfg, tables: shading.ShadingTables) -> dict:
-    """One episode's randomisation (a dict of float32 arrays; see the module docstring)."""
+def draw(key, cfg, tables: shading.ShadingTables, removable=None) -> dict:
+    """One episode's randomisation (a dict of float32 arrays; see the module docstring);
+    `removable`: (G,) bool by geom id, the primitives `dr_remove_p` may take out."""
     k = iter(jax.random.split(key, 24))   # one key per draw below (17), room to add
     uni = lambda lo_hi, shape=(): jax.random.uniform(next(k), shape, jnp.float32, *lo_hi)
     sym = lambda a, shape=(): jax.random.uniform(next(k), shape, jnp.float32, -a, a)
@@ -81,7 +85,12 @@ def draw(key, cfg, tables: shading.ShadingTables) -> dict:
     base = jnp.concatenate([jnp.asarray(tables.geoms[1:, 9:12]), jnp.asarray(tables.floor_rgb)])
     idx = jnp.concatenate([jnp.arange(n), jnp.array([n, n])])
     rgb = jitter_colours(base, hue[idx], sat[idx], val[idx])
+    out = {}
+    if cfg.dr_remove_p > 0:
+        keep = ~jax.random.bernoulli(next(k), cfg.dr_remove_p, (tables.geoms.shape[0],))
+        out["present"] = (keep | ~np.asarray(removable, bool)).astype(jnp.float32)
     return {
+        **out,
         "light_dir": light,
         "diffuse": shading.DIFFUSE * uni(cfg.dr_light_intensity),
         "ambient": shading.AMBIENT * uni(cfg.dr_ambient),

@@ -146,21 +146,24 @@ class HitCode:
         return jnp.where(hit, t, jnp.inf), jnp.where(hit, gid, -1).astype(jnp.int32)
 
 
-def cast_analytic(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot, oz=None, moving=None):
+def cast_analytic(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot, oz=None, moving=None,
+                  present=None):
     """(t, gid) per ray for a camera at (ox, oy, oz) with yaw (cos, sin).
 
     dirs_robot: (dx, dy, dz) robot-frame ray components, each of shape (P,) (constants in the
     env; XLA folds everything that depends on them alone).
     ox, oy, cos, sin: scalars (vmap them for batches). oz: scene.oz if None, else a (traced)
     height within the scene's jitter of it. moving: None, or {"gid", "cx", "cy", "r", "h"}
-    (N, 1) columns of tall cylinders at traced positions (pedestrians).
+    (N, 1) columns of tall cylinders at traced positions (pedestrians). present: None, or a
+    traced mask by geom id (0: the primitive is removed for this episode, rays pass it).
     Returns t (P,) float32 (inf where nothing is hit) and gid (P,) int32.
     """
     code = HitCode(scene.num_geoms)
-    return code.decode(cast_analytic_key(scene, ox, oy, cos, sin, dirs_robot, oz, moving))
+    return code.decode(cast_analytic_key(scene, ox, oy, cos, sin, dirs_robot, oz, moving, present))
 
 
-def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot, oz=None, moving=None):
+def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot, oz=None, moving=None,
+                      present=None):
     """The packed `HitCode` key per ray (int32 (P,)); see `cast_analytic`."""
     code = HitCode(scene.num_geoms)
     oz = scene.oz if oz is None else oz
@@ -187,6 +190,8 @@ def cast_analytic_key(scene: AnalyticScene, ox, oy, cos, sin, dirs_robot, oz=Non
         return jnp.maximum(tn, jnp.minimum(ta, tb)), jnp.minimum(tf, jnp.maximum(ta, tb))
 
     def nearest(t, gid, valid):  # (G, P) candidates -> (P,) key of the nearest
+        if present is not None and gid.shape[0] and int(np.max(gid)) < present.shape[0]:
+            valid = valid & (present[gid] > 0)      # removed primitives: rays pass through
         return code.encode(t, gid, valid).min(axis=0)
 
     if scene.aligned:
@@ -297,7 +302,8 @@ class Renderer:
         origin = jnp.stack([ox, oy, oz])
         if self.kind == "analytic":
             moving = None if moving_xy is None else self.moving_columns(moving_xy)
-            t, gid = cast_analytic(self.scene, ox, oy, c, s, rays, traced_oz, moving)
+            present = None if look is None else look.get("present")
+            t, gid = cast_analytic(self.scene, ox, oy, c, s, rays, traced_oz, moving, present)
         else:
             if data is None:
                 raise GTRLError("the 'mjx' raycaster needs the env's mjx.Data")

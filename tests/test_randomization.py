@@ -188,3 +188,38 @@ def test_train_randomize_flag_resolves_the_ranges(tmp_path, capsys):
         randomization.ranges("wild")
     off = EnvConfig(**randomization.ranges("off"))
     assert not off.randomized
+
+
+def test_removal_draws_spare_the_walls():
+    cfg = EnvConfig(dr_remove_p=0.3)
+    env = make_env("lab", cfg)
+    draw = jax.jit(jax.vmap(lambda k: env.draw_randomization(k)))
+    present = np.asarray(draw(jax.random.split(jax.random.key(1), 400))["present"])
+    walls = [0] + [1 + i for i, b in enumerate(env.world.boxes) if b.name.startswith("wall")]
+    assert (present[:, walls] == 1).all()
+    others = np.setdiff1d(np.arange(present.shape[1]), walls)
+    assert abs(1 - present[:, others].mean() - 0.3) < 0.02
+    assert "present" not in env.draw_randomization(jax.random.key(0)) or cfg.dr_remove_p > 0
+    assert "present" not in make_env("lab", **SMALL, dr_hue=0.1).draw_randomization(jax.random.key(0))
+
+
+@pytest.mark.slow                        # two env programs (~20 s)
+def test_removed_furniture_is_neither_seen_nor_felt():
+    """Driving north at the island bench: the plain lab stops it (a collision); with every
+    piece of furniture removed the robot drives on and no ray hits any of it."""
+    pose, goal = jnp.array([-2.5, -2.6, math.pi / 2]), jnp.array([-2.5, 3.5])
+    out = {}
+    for p in (0.0, 1.0):
+        env = make_env("lab", image_width=32, image_height=24, dr_remove_p=p, dr_latency_p=1e-12)
+        state, step = jax.jit(env.reset_to)(jax.random.key(0), pose, goal), jax.jit(env.step)
+        hits = 0
+        for _ in range(15):
+            state = step(state, jnp.array([1.0, 0.0]))
+            hits += float(state.info["collision"])
+        out[p] = (hits, float(state.info["pose"][1]))
+        look = state.info["dr"]
+        _, gid, _, _ = jax.jit(lambda q, lk: env.renderer.cast(q, None, lk))(state.info["pose"], look)
+        seen = set(np.unique(np.asarray(gid)).tolist())
+        furniture = {1 + i for i, b in enumerate(env.world.boxes) if not b.name.startswith("wall")}
+        assert (seen & furniture) if p == 0 else not (seen & furniture)
+    assert out[0.0][0] > 0 and out[1.0] == (0.0, pytest.approx(-2.6 + 15 * 0.2, abs=1e-3))
