@@ -91,6 +91,7 @@ def footprint_clearance(arrays: WorldArrays, pose, length: float, width: float, 
     `present`: None, or a (1 + nb + nc,) mask by geom id (domain randomisation's removed
     primitives are 0: they do not count).
     """
+    nb, nc = len(arrays.box_yaw), len(arrays.cyl_radius)
     absent = (lambda ids: 0.0) if present is None else \
         (lambda ids: xp.where(xp.asarray(present)[ids] > 0, 0.0, xp.inf))
     pose = xp.asarray(pose)
@@ -103,14 +104,12 @@ def footprint_clearance(arrays: WorldArrays, pose, length: float, width: float, 
         v = xp.minimum(xp.minimum(cx - xmin, xmax - cx), xp.minimum(cy - ymin, ymax - cy))
         d = v if d is None else xp.minimum(d, v)
     foot = tuple(v[..., None] for v in (x, y, c, s)) + (hx, hy)
-    if len(arrays.box_yaw):
+    if nb:
         boxes = (arrays.box_center[:, 0], arrays.box_center[:, 1], np.cos(arrays.box_yaw),
                  np.sin(arrays.box_yaw), arrays.box_half[:, 0], arrays.box_half[:, 1])
-        nb = len(arrays.box_yaw)
         d = xp.minimum(d, (rect_rect_clearance(foot, boxes, xp=xp)
                            + absent(np.arange(1, 1 + nb))).min(axis=-1))
-    if len(arrays.cyl_radius):
-        nb, nc = len(arrays.box_yaw), len(arrays.cyl_radius)
+    if nc:
         sdf = rect_point_sdf(arrays.cyl_center[:, 0], arrays.cyl_center[:, 1], *foot, xp=xp)
         d = xp.minimum(d, (sdf - arrays.cyl_radius + absent(np.arange(1 + nb, 1 + nb + nc))).min(axis=-1))
     return d

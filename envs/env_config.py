@@ -176,30 +176,28 @@ class EnvConfig:
         number("pedestrian_radius", 0.0, strict=True)
         number("pedestrian_keepout", 0.0)
         number("pedestrian_robot_gap", 0.0)
-        ps = self.pedestrian_speed
-        check(isinstance(ps, tuple) and len(ps) == 2 and 0 <= ps[0] <= ps[1] <= 3.0,
-              f"EnvConfig.pedestrian_speed must be a range (low, high) in m/s with 0 <= low <= "
-              f"high <= 3, got {ps!r}")
+        self._check_range("pedestrian_speed", 0.0, 3.0)
         check(self.pedestrian_height > self.camera_height + self.dr_camera_height,
               f"EnvConfig.pedestrian_height ({self.pedestrian_height} m) must be above the "
               f"camera (camera_height + dr_camera_height = "
               f"{self.camera_height + self.dr_camera_height} m)")
         check(self.pedestrian_speed[1] * self.dt <= 2 * (self.pedestrian_radius + 0.02),
-              f"EnvConfig.pedestrian_speed's high end x dt must be <= 2 x (pedestrian_radius + "
-              f"0.02 m), or a pedestrian could step through a thin wall")
+              "EnvConfig.pedestrian_speed's high end x dt must be <= 2 x (pedestrian_radius + "
+              "0.02 m), or a pedestrian could step through a thin wall")
         check(self.goal_max_distance >= self.goal_min_distance,
               f"EnvConfig.goal_max_distance ({self.goal_max_distance}) must be >= "
               f"goal_min_distance ({self.goal_min_distance})")
 
+    def _check_range(self, name, low, high=math.inf) -> None:
+        v = getattr(self, name)
+        check(isinstance(v, tuple) and len(v) == 2
+              and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                      and math.isfinite(x) for x in v) and low <= v[0] <= v[1] <= high,
+              f"EnvConfig.{name} must be a range (low, high) with {low} <= low <= high"
+              f"{f' <= {high}' if math.isfinite(high) else ''}, got {v!r}")
 
     def _check_randomization(self, number) -> None:
-        def span(name, low, high=math.inf):
-            v = getattr(self, name)
-            check(isinstance(v, tuple) and len(v) == 2
-                  and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                          and math.isfinite(x) for x in v) and low <= v[0] <= v[1] <= high,
-                  f"EnvConfig.{name} must be a range (low, high) with {low} <= low <= high"
-                  f"{f' <= {high}' if math.isfinite(high) else ''}, got {v!r}")
+        span = self._check_range
 
         for name in ("dr_light_intensity", "dr_ambient", "dr_saturation", "dr_value",
                      "dr_noise_scale", "dr_v_scale", "dr_omega_scale"):

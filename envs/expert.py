@@ -262,11 +262,8 @@ class Expert:
 
     def pedestrians_ahead(self, peds):
         """The pedestrians one step on, each walking straight at its speed towards its waypoint."""
-        _, jnp = _jax()
-        to = peds["target"] - peds["xy"]
-        dist = jnp.linalg.norm(to, axis=-1)
-        stride = jnp.minimum(peds["speed"] * self.env.config.dt, dist)
-        return {**peds, "xy": peds["xy"] + to * (stride / jnp.maximum(dist, 1e-6))[:, None]}
+        from envs.pedestrians import walk_on
+        return {**peds, "xy": walk_on(peds, self.env.config.dt)[0]}
 
     def action(self, field, pose, goal_xy, peds=None):
         """The expert's normalised action (2,) in [-1, 1]: the inverse of NavEnv.command."""

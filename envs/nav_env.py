@@ -89,6 +89,9 @@ class NavEnv:
                                  cfg.dr_camera_height, cfg.pedestrians, cfg.pedestrian_radius,
                                  cfg.pedestrian_height)
         self.sampler = EpisodeSampler(self.world, cfg)
+        # by geom id, what dr_remove_p may take out: everything but the floor and the walls
+        self.removable = [False] + [not p.name.startswith("wall")
+                                    for p in (*self.world.boxes, *self.world.cylinders)]
         self._data0 = self._initial_data()
 
     def _initial_data(self):
@@ -177,8 +180,7 @@ class NavEnv:
             info["dr"] = dr
         if peds is not None:
             info["peds"] = peds
-        metrics = {"distance": dist, "clearance": self.clearance(
-                       pose, peds, None if dr is None else dr.get("present")),
+        metrics = {"distance": dist, "clearance": self.clearance(pose, peds, (dr or {}).get("present")),
                    "r_h": zero, "r_a": zero, "r_g": zero, "r_c": zero, "r_s": zero}
         return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
@@ -195,10 +197,8 @@ class NavEnv:
         when it is off."""
         if not self.config.randomized:
             return None
-        removable = [False] + [not b.name.startswith("wall") for b in self.world.boxes] + \
-            [not c.name.startswith("wall") for c in self.world.cylinders]
         return randomization.draw(jax.random.fold_in(key, randomization.DR_SALT), self.config,
-                                  self.renderer.tables, removable)
+                                  self.renderer.tables, self.removable)
 
     def clearance(self, pose, peds=None, present=None):
         """Footprint clearance (m) at pose (..., 3): exact distance, <= 0 when overlapping;
@@ -296,8 +296,8 @@ class NavEnv:
         if peds is not None:                # pedestrians move first, then the robot
             peds = pedestrians.walk(jax.random.fold_in(k_noise, pedestrians.PED_SALT), peds,
                                     self.sampler, self.arrays, cfg, state.pipeline_state.qpos[:2])
-        present = None if dr is None else dr.get("present")
-        data, collision, clear = self.physics(state.pipeline_state, v, omega, peds, present)
+        data, collision, clear = self.physics(state.pipeline_state, v, omega, peds,
+                                              (dr or {}).get("present"))
         q = data.qpos
         pose = jnp.stack([q[0], q[1], wrap_angle(q[2])])
         dist = jnp.linalg.norm(info["goal_xy"] - pose[:2])

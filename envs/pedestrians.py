@@ -61,14 +61,20 @@ def place(key, sampler, arrays, cfg, robot_xy) -> dict:
             "speed": jax.random.uniform(k_speed, (n,), minval=lo, maxval=hi)}
 
 
+def walk_on(peds: dict, dt: float):
+    """(positions after dt walking straight at their speeds towards their waypoints (N, 2),
+    distances to the waypoints (N,)): the unobstructed step (the expert's prediction too)."""
+    to = peds["target"] - peds["xy"]
+    dist = jnp.linalg.norm(to, axis=-1)
+    stride = jnp.minimum(peds["speed"] * dt, dist)
+    return peds["xy"] + to * (stride / jnp.maximum(dist, 1e-6))[:, None], dist
+
+
 def walk(key, peds: dict, sampler, arrays, cfg, robot_xy) -> dict:
     """The pedestrians one control step later (module docstring)."""
     r, dt = cfg.pedestrian_radius, cfg.dt
     xy, target, speed = peds["xy"], peds["target"], peds["speed"]
-    to = target - xy
-    dist = jnp.linalg.norm(to, axis=-1)
-    stride = jnp.minimum(speed * dt, dist)
-    nxt = xy + to * (stride / jnp.maximum(dist, 1e-6))[:, None]
+    nxt, dist = walk_on(peds, dt)
     wall = point_clearance(arrays, nxt[:, 0], nxt[:, 1]) < r + _WALL_GAP
     n = xy.shape[0]
     near = lambda other: (jnp.linalg.norm(nxt[:, None] - other[None], axis=-1) < 2 * r + _PEER_GAP) \
@@ -102,4 +108,4 @@ def shading_rows(xy, cfg):
                             cfg.pedestrian_height * one, cfg.pedestrian_radius * one, colour], axis=1)
 
 
-__all__ = ["place", "walk", "footprint_clearance", "shading_rows", "PED_SALT"]
+__all__ = ["place", "walk", "walk_on", "footprint_clearance", "shading_rows", "PED_SALT"]

@@ -31,13 +31,37 @@ def top_down_map(world, poses, height_px: int, numbers: bool = True):
     return img
 
 
+def frame_grid(frames, labels, cols: int, scale: int):
+    """PIL image of uint8 (H, W, 1|3) frames in rows of `cols`, each upscaled and labelled."""
+    import numpy as np
+    from PIL import Image, ImageDraw
+    frames = [np.repeat(f, 3, axis=-1) if f.shape[-1] == 1 else f for f in frames]
+    h, w = frames[0].shape[0] * scale, frames[0].shape[1] * scale
+    rows, label = int(math.ceil(len(frames) / cols)), 12
+    grid = Image.new("RGB", (min(len(frames), cols) * w, rows * (h + label)), (255, 255, 255))
+    draw = ImageDraw.Draw(grid)
+    for i, (frame, text) in enumerate(zip(frames, labels)):
+        x0, y0 = (i % cols) * w, (i // cols) * (h + label)
+        grid.paste(Image.fromarray(frame).resize((w, h), Image.NEAREST), (x0, y0 + label))
+        draw.text((x0 + 2, y0), text, fill=(0, 0, 0))
+    return grid
+
+
+def beside(left, right):
+    """The two PIL images side by side (4 px apart, white), as tall as the left one."""
+    from PIL import Image
+    out = Image.new("RGB", (left.width + right.width + 4, left.height), (255, 255, 255))
+    out.paste(left, (0, 0))
+    out.paste(right, (left.width + 4, 0))
+    return out
+
+
 def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, with_map: bool,
                 same_pose: bool = False):
     """(PIL image, poses) of `count` frames from random free poses (or all from the first one:
     with domain randomisation on, its randomised looks side by side)."""
     import jax
     import numpy as np
-    from PIL import Image, ImageDraw
 
     from envs import make_env
     env = make_env(world_spec, config)
@@ -47,28 +71,12 @@ def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int
         first = jax.tree_util.tree_map(lambda x: x[0], states.info)
         states = jax.jit(jax.vmap(env.reset_to, in_axes=(0, None, None)))(
             keys, first["pose"], first["goal_xy"])
-    c = config.channels
-    frames = np.asarray(states.obs["image"][..., -c:])  # the newest frame of each stack
-    if c == 1:
-        frames = np.repeat(frames, 3, axis=-1)
+    frames = np.asarray(states.obs["image"][..., -config.channels:])  # each stack's newest frame
     poses = np.asarray(states.info["pose"])
-    h, w = frames.shape[1] * scale, frames.shape[2] * scale
-    rows = int(math.ceil(count / cols))
-    label = 12
-    grid = Image.new("RGB", (min(count, cols) * w, rows * (h + label)), (255, 255, 255))
-    draw = ImageDraw.Draw(grid)
-    for i, frame in enumerate(frames):
-        tile = Image.fromarray(frame).resize((w, h), Image.NEAREST)
-        x0, y0 = (i % cols) * w, (i // cols) * (h + label)
-        grid.paste(tile, (x0, y0 + label))
-        x, y, yaw = poses[i]
-        draw.text((x0 + 2, y0), f"{i}: x={x:.1f} y={y:.1f} yaw={math.degrees(yaw):.0f}deg", fill=(0, 0, 0))
+    grid = frame_grid(frames, [f"{i}: x={x:.1f} y={y:.1f} yaw={math.degrees(yaw):.0f}deg"
+                               for i, (x, y, yaw) in enumerate(poses)], cols, scale)
     if with_map:
-        panel = top_down_map(env.world, poses, grid.height)
-        out = Image.new("RGB", (grid.width + panel.width + 4, grid.height), (255, 255, 255))
-        out.paste(grid, (0, 0))
-        out.paste(panel, (grid.width + 4, 0))
-        grid = out
+        grid = beside(grid, top_down_map(env.world, poses, grid.height))
     return grid, poses
 
 
@@ -77,7 +85,7 @@ def walk_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, 
     `every` steps, beside a map with the robot's poses and every pedestrian's track."""
     import jax
     import numpy as np
-    from PIL import Image, ImageDraw
+    from PIL import ImageDraw
 
     from envs import make_env
     from envs.expert import Expert
@@ -97,16 +105,7 @@ def walk_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, 
             break
         state = step(state, act(field, state.info["pose"], state.info["goal_xy"],
                                 state.info.get("peds")))
-    if config.channels == 1:
-        frames = [np.repeat(f, 3, axis=-1) for f in frames]
-    h, w = frames[0].shape[0] * scale, frames[0].shape[1] * scale
-    rows, label = int(math.ceil(len(frames) / cols)), 12
-    grid = Image.new("RGB", (min(len(frames), cols) * w, rows * (h + label)), (255, 255, 255))
-    draw = ImageDraw.Draw(grid)
-    for i, frame in enumerate(frames):
-        x0, y0 = (i % cols) * w, (i // cols) * (h + label)
-        grid.paste(Image.fromarray(frame).resize((w, h), Image.NEAREST), (x0, y0 + label))
-        draw.text((x0 + 2, y0), f"{i}: step {i * every}", fill=(0, 0, 0))
+    grid = frame_grid(frames, [f"{i}: step {i * every}" for i in range(len(frames))], cols, scale)
     panel = top_down_map(env.world, poses, grid.height)
     if tracks:
         pd = ImageDraw.Draw(panel)
@@ -119,7 +118,4 @@ def walk_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, 
             pd.line([px(p) for p in arr[:, k]], fill=(30, 90, 200), width=1)
             x, y = px(arr[-1, k])
             pd.ellipse([x - r, y - r, x + r, y + r], outline=(30, 90, 200), width=2)
-    out = Image.new("RGB", (grid.width + panel.width + 4, grid.height), (255, 255, 255))
-    out.paste(grid, (0, 0))
-    out.paste(panel, (grid.width + 4, 0))
-    return out, np.stack(poses)
+    return beside(grid, panel), np.stack(poses)

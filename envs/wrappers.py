@@ -61,14 +61,11 @@ def autoreset_step(env, state: State, action):
     pose = jnp.where(done, start, tr.pose)
     goal = jnp.where(done, goal, state.info["goal_xy"])
     data = base.data_at(start, tr.data, where=done)
-    dr = tr.dr                          # a new episode draws new looks and dynamics
-    if dr is not None:
-        dr = jax.tree_util.tree_map(lambda n, o: jnp.where(done, n, o),
-                                    base.draw_randomization(tr.key_reset), dr)
-    peds = tr.peds                      # and new pedestrians around its start
-    if peds is not None:
-        peds = jax.tree_util.tree_map(lambda n, o: jnp.where(done, n, o),
-                                      base.place_pedestrians(tr.key_reset, start), peds)
+    # a new episode draws new looks and dynamics, and new pedestrians around its start
+    renew = lambda new, old: None if old is None else \
+        jax.tree_util.tree_map(lambda n, o: jnp.where(done, n, o), new, old)
+    dr = renew(base.draw_randomization(tr.key_reset), tr.dr)
+    peds = renew(base.place_pedestrians(tr.key_reset, start), tr.peds)
     obs = base.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=done, look=dr,
                        peds=peds)
     steps = jnp.where(done, 0, tr.steps)
