@@ -86,10 +86,10 @@ def bench_updates(cfg, seeds: int, layout: str, updates: int, repeats: int) -> d
             "compile_s": compile_s}
 
 
-def bench_fast(chunks: int) -> dict:
+def bench_fast(chunks: int, overrides: dict) -> dict:
     from train import train_config as tc
     from train import loop
-    c = tc.preset("fast")
+    c = tc.build(tc.preset("fast"), overrides["train"], overrides["env"], overrides["model"])
     prog = loop.get_program(c)
     state = prog.init()
     # warm the replay past learning_starts so the timed chunks run their updates
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     p.add_argument("--base", default="paper",
                    help="preset the env/update phases start from (smoke: a quick CPU check)")
     p.add_argument("--set", nargs="*", default=[], metavar="[env.|model.]FIELD=VALUE",
-                   help="config overrides of the paper phase, e.g. two_encoder_passes=True "
+                   help="config overrides of every phase, e.g. two_encoder_passes=True "
                         "model.dtype=bfloat16")
     p.add_argument("--out", default="bench/train_throughput.json")
     args = p.parse_args(argv)
@@ -183,8 +183,12 @@ def main(argv=None) -> int:
     t_start = _now()
     seeds_list = [int(s) for s in args.seeds.split(",") if s]
     skip = set(filter(None, args.skip.split(",")))
+    from profile_train import parse_overrides
+    overrides = parse_overrides(args.set)
     paper = tc.build(tc.preset(args.base), {"chunk_steps": args.env_chunk_steps,
-                                            "num_envs": 1, "progress": False})
+                                            "num_envs": 1, "progress": False,
+                                            **overrides["train"]},
+                     overrides["env"], overrides["model"])
     dev = jax.devices()[0]
     report = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
               "devices": len(jax.devices()), "jax": jax.__version__, "args": vars(args),
@@ -218,10 +222,9 @@ def main(argv=None) -> int:
             phase(f"update:{layout}:{s}",
                   lambda s=s, layout=layout: bench_updates(paper, s, layout, args.updates,
                                                            args.repeats))
-    phase("fast", lambda: bench_fast(args.chunks))
-    from profile_train import parse_overrides
+    phase("fast", lambda: bench_fast(args.chunks, overrides))
     phase("paper", lambda: bench_paper(args.paper_seeds, args.paper_steps,
-                                       parse_overrides(args.set)))  # longest: last
+                                       overrides))  # longest: last
     report["total_s"] = _now() - t_start
     Path(args.out).write_text(json.dumps(report, indent=1))
     print_table(report)
