@@ -11,7 +11,8 @@
 # profile (XLA cost analysis + device-kernel trace of the SAC update, then PROFILE_VARIANTS),
 # study (the paper-scale study stages of STUDY_ARGS, e.g. "--stages methods --budget-minutes 8"),
 # planner (the DWA baseline on the fixed 20 x 50 evaluation sets of PLANNER_WORLDS),
-# envdr (env throughput with domain randomisation and with 8 pedestrians).
+# envdr (env throughput with domain randomisation and with 8 pedestrians),
+# tts (bench/time_to_success.py: wall time until a preset reaches a success rate, TTS_ARGS).
 set -u
 OUT=${OUT:-/tmp/gpu_all}
 STAGE=$(mktemp -d)
@@ -21,6 +22,7 @@ ENV_ARGS=${ENV_ARGS:---n-envs 1 64 1024 4096 --sizes 160x120 80x60 --raycasters 
 TRAIN_ARGS=${TRAIN_ARGS:---seeds 1,5,32 --layouts shared,separate --paper-steps 2000 --budget-s 150}
 GVV_ARGS=${GVV_ARGS:---total-steps 5000 --budget-s 170}
 PROFILE_ARGS=${PROFILE_ARGS:---preset paper --seeds 1,5 --trace}
+TTS_ARGS=${TTS_ARGS:---preset fast --gtrl --max-minutes 4}
 # Further profile runs, ';'-separated lists of overrides, each its own invocation (5 seeds).
 PROFILE_VARIANTS=${PROFILE_VARIANTS:-two_encoder_passes=True;two_encoder_passes=True model.dtype=bfloat16}
 mkdir -p "$OUT"
@@ -31,12 +33,19 @@ cat "$STAGE/device.txt" | tee "$OUT/summary.txt"
 
 step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $STAGE/NAME.{log,err}
   local name=$1 cap=$2; shift 2
-  local t0=$SECONDS
-  timeout "$cap" "$@" > "$STAGE/$name.log" 2> "$STAGE/$name.err"
-  echo "[$name] exit $? after $((SECONDS - t0)) s" | tee -a "$OUT/summary.txt"
+  local t0=$SECONDS rc
+  # a call cut short (the session's device time running out) still returns the step so far
+  ( while sleep 45; do pack; done ) & local packer=$!
+  timeout "$cap" "$@" > "$STAGE/$name.log" 2> "$STAGE/$name.err"; rc=$?
+  kill "$packer" 2> /dev/null
+  echo "[$name] exit $rc after $((SECONDS - t0)) s" | tee -a "$OUT/summary.txt"
   tail -n 25 "$STAGE/$name.log" | tee -a "$OUT/summary.txt"
-  # checkpoints (replay included) and demonstrations are GBs at paper scale: results only
-  tar --exclude=checkpoints --exclude=demos -czf "$OUT/gpu_all.tar.gz" -C "$STAGE" .
+  pack
+}
+
+pack() {  # checkpoints (replay included) and demonstrations are GBs at paper scale: results only
+  tar --exclude=checkpoints --exclude=demos -czf "$OUT/gpu_all.tar.gz.part" -C "$STAGE" . 2> /dev/null \
+    && mv "$OUT/gpu_all.tar.gz.part" "$OUT/gpu_all.tar.gz"
 }
 
 # Steps run in the order $STEPS names them.
@@ -65,11 +74,13 @@ for s in $STEPS; do
                --steps 20 --repeats 3 --max-seconds 90 $v \
                --json "$STAGE/env_throughput_gpu_$(echo "$v" | tr -dc a-z0-9).json"
            done ;;
+    tts) step tts "${TTS_CAP:-300}" python3 bench/time_to_success.py $TTS_ARGS \
+           --out "$STAGE/time_to_success.json" ;;
     planner) for w in ${PLANNER_WORLDS:-lab office}; do
                step "planner_$w" "${PLANNER_CAP:-150}" python3 -m train.cli baseline --world "$w" \
                  --batch 1000 --json "$STAGE/baseline_dwa_$w.json"
              done ;;
-    *) echo "unknown step $s (env, train, gvv, profile, study, planner, envdr)" | tee -a "$OUT/summary.txt" ;;
+    *) echo "unknown step $s (env, train, gvv, profile, study, planner, envdr, tts)" | tee -a "$OUT/summary.txt" ;;
   esac
 done
 true
