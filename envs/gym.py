@@ -65,7 +65,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from envs import EnvConfig, NavEnv, State, World, footprint_clearance, make_env
-from envs.wrappers import autoreset_step
+from envs.wrappers import batched_autoreset_step
 
 ENV_ID = "GTRL/Nav-v0"
 _OPTION_KEYS = ("pose", "goal")
@@ -285,7 +285,7 @@ def _vector_step(env: NavEnv, states: State, actions, with_final: bool):
     The final observation of an ended episode is rendered only when some env ended this step
     (lax.cond on a scalar predicate really branches), with the same noise key as the frame the
     single env would have shown, so it equals NavGymEnv's last observation of that episode."""
-    new, tr, final = jax.vmap(functools.partial(autoreset_step, env))(states, actions)
+    new, tr, final = batched_autoreset_step(env, states, actions)
     out = {
         "reward": tr.reward, "terminated": (tr.success + tr.collision) > 0, "truncated": tr.truncation > 0,
         "success": tr.success > 0, "collision": tr.collision > 0, "metrics": tr.metrics,

@@ -8,8 +8,14 @@ repeated `frames` times), while reward, done, success, collision and truncation 
 the step that just ended (Brax's convention). The ended episode's last image is not
 rendered — that would double the rendering cost; a learner that bootstraps time-outs
 should drop transitions with info['truncation'] = 1 or treat them as it sees fit.
+
+`VmapWrapper(AutoReset(env))` (and the training loop, the gym vector env, `gtrl bench-env`)
+step through `batched_autoreset_step`: the same numbers as vmapping AutoReset's step, but the
+new episodes' draws run only for the envs that ended one.
 """
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -56,7 +62,57 @@ def autoreset_step(env, state: State, action):
     (train/loop.py does, for time-outs, whose TD target bootstraps from it)."""
     base = env.unwrapped
     tr = base.transition(state, action)
-    start, goal = base.sampler.sample(tr.key_reset)
+    return _finish(base, state, tr, new_episode(base, tr.key_reset))
+
+
+def batched_autoreset_step(env, states: State, actions, chunk: int | None = None):
+    """`autoreset_step` over a leading env axis, with the same numbers, drawing new episodes
+    only for the envs whose step ended one.
+
+    Under vmap a per-env draw runs for every env at every step (a select keeps it only where
+    done): the start/goal sampler's candidates and clearances, and the pedestrians' placement,
+    cost more than the rest of a step but are needed ~1/episode-length of the time. Here the
+    ended envs' reset keys are gathered `chunk` at a time (a while loop: no pass when none
+    ended) and only those draws are computed."""
+    base = env.unwrapped
+    tr = jax.vmap(base.transition)(states, actions)
+    fresh = map_where(lambda k: new_episode(base, k), tr.key_reset, tr.done > 0, chunk)
+    return jax.vmap(functools.partial(_finish, base))(states, tr, fresh)
+
+
+def new_episode(base: NavEnv, key):
+    """(start pose, goal, domain randomisation, pedestrians) of an episode from its reset key."""
+    start, goal = base.sampler.sample(key)
+    return start, goal, base.draw_randomization(key), base.place_pedestrians(key, start)
+
+
+def map_where(fn, xs, where, chunk: int | None = None):
+    """vmap(fn)(xs) on the rows where `where` (B,) holds, zeros on the others, computing fn
+    only for those rows, `chunk` per pass (default max(min(B, 4), B // 16))."""
+    b = where.shape[0]
+    chunk = min(b, chunk or max(min(b, 4), b // 16))
+    batched = jax.vmap(fn)
+    shapes = jax.eval_shape(batched, xs)
+    out = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    count = jnp.sum(where, dtype=jnp.int32)
+    # rows to draw first, then b (out of range: their results are dropped by the scatter)
+    order = jnp.nonzero(where, size=-(-b // chunk) * chunk, fill_value=b)[0]
+
+    def one_pass(carry):
+        i, out = carry
+        rows = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
+        picked = jax.tree_util.tree_map(lambda x: x[jnp.minimum(rows, b - 1)], xs)
+        vals = batched(picked)
+        out = jax.tree_util.tree_map(lambda o, v: o.at[rows].set(v, mode="drop"), out, vals)
+        return i + 1, out
+
+    return jax.lax.while_loop(lambda c: c[0] * chunk < count, one_pass, (0, out))[1]
+
+
+def _finish(base: NavEnv, state: State, tr, fresh):
+    """The rest of an AutoReset step, given the transition and a new episode's draws (used
+    where the step ended one)."""
+    start, goal, new_dr, new_peds = fresh
     done = tr.done > 0
     pose = jnp.where(done, start, tr.pose)
     goal = jnp.where(done, goal, state.info["goal_xy"])
@@ -64,8 +120,8 @@ def autoreset_step(env, state: State, action):
     # a new episode draws new looks and dynamics, and new pedestrians around its start
     renew = lambda new, old: None if old is None else \
         jax.tree_util.tree_map(lambda n, o: jnp.where(done, n, o), new, old)
-    dr = renew(base.draw_randomization(tr.key_reset), tr.dr)
-    peds = renew(base.place_pedestrians(tr.key_reset, start), tr.peds)
+    dr = renew(new_dr, tr.dr)
+    peds = renew(new_peds, tr.peds)
     obs = base.observe(tr.key_noise, pose, goal, data, state.obs["image"], first=done, look=dr,
                        peds=peds)
     steps = jnp.where(done, 0, tr.steps)
@@ -91,4 +147,6 @@ class VmapWrapper(Wrapper):
         return jax.vmap(self.env.reset)(key)
 
     def step(self, state: State, action) -> State:
+        if isinstance(self.env, AutoReset):   # new episodes drawn only where one ended
+            return batched_autoreset_step(self.env.env, state, action)[0]
         return jax.vmap(self.env.step)(state, action)

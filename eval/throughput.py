@@ -63,11 +63,10 @@ def measure(world: str, n_envs: int, size: tuple[int, int], raycaster: str, step
     import jax
     import jax.numpy as jnp
 
-    from envs import AutoReset, make_env
+    from envs import AutoReset, VmapWrapper, make_env
     width, height = size
     env = make_env(world, image_width=width, image_height=height, raycaster=raycaster, **config)
-    auto = AutoReset(env)
-    step = jax.vmap(auto.step)
+    step = VmapWrapper(AutoReset(env)).step
 
     def rollout(states, key):
         def body(carry, _):

@@ -219,6 +219,57 @@ def test_vmap_and_auto_reset_draws_new_goals(sim):
     assert (np.asarray(env.clearance(np.asarray(poses)[2])) >= env.config.start_clearance - 1e-5).all()
 
 
+def test_map_where_computes_the_chosen_rows_only():
+    from envs.wrappers import map_where
+    calls = []
+    xs = {"a": jnp.arange(10.0), "b": jnp.arange(20.0).reshape(10, 2)}
+    where = jnp.array([0, 1, 0, 0, 1, 1, 0, 1, 0, 1], bool)
+
+    def fn(x):
+        jax.debug.callback(lambda v: calls.append(float(v)), x["a"])   # one call per computed row
+        return x["a"] * 2.0, x["b"].sum()
+
+    for chunk in (1, 2, 3, 10):
+        calls.clear()
+        a, b = jax.jit(lambda x, w, c=chunk: map_where(fn, x, w, c))(xs, where)
+        jax.effects_barrier()
+        np.testing.assert_array_equal(a, np.where(where, 2.0 * np.arange(10.0), 0.0))
+        np.testing.assert_array_equal(b, np.where(where, np.arange(20.0).reshape(10, 2).sum(1), 0.0))
+        real = [c for c in calls if c in (1.0, 4.0, 5.0, 7.0, 9.0)]
+        assert sorted(set(real)) == [1.0, 4.0, 5.0, 7.0, 9.0]
+        assert len(calls) == -(-5 // chunk) * chunk          # whole passes over the chosen rows
+    calls.clear()
+    a, _ = jax.jit(lambda x, w: map_where(fn, x, w))(xs, jnp.zeros(10, bool))
+    jax.effects_barrier()
+    assert calls == [] and not np.asarray(a).any()           # nothing ended: no pass at all
+
+
+@pytest.mark.parametrize("extra", [{}, dict(pedestrians=3, dr_remove_p=0.2, dr_light_deg=20.0)],
+                         ids=["plain", "dr+pedestrians"])
+def test_batched_autoreset_equals_the_per_env_step(extra):
+    """The batched step (new episodes drawn only where one ended) gives the per-env AutoReset's
+    numbers exactly: same starts, goals, looks, pedestrians, images."""
+    import functools
+    from envs.wrappers import autoreset_step, batched_autoreset_step
+    env = make_env(env_world(), image_width=8, image_height=6, max_steps=6, **extra)
+    n = 12
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), n))
+    actions = jax.random.uniform(jax.random.key(4), (16, n, 2), minval=-1.0, maxval=1.0)
+
+    def roll(step):
+        def body(s, a):
+            new, tr, final = step(s, a)
+            return new, (new, tr.done, final["pose"])
+        return jax.jit(lambda s: jax.lax.scan(body, s, actions))(states)
+
+    per_env = roll(jax.vmap(functools.partial(autoreset_step, env)))
+    batched = roll(functools.partial(batched_autoreset_step, env, chunk=2))
+    assert int(per_env[1][1].sum()) > n                      # episodes ended, several per step
+    data = lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    for x, y in zip(jax.tree_util.tree_leaves(per_env), jax.tree_util.tree_leaves(batched)):
+        np.testing.assert_array_equal(data(x), data(y))
+
+
 @pytest.mark.slow                        # the mjx caster's env compile (~6 s); test_raycast checks the casters
 def test_mjx_raycaster_env_matches_analytic_on_boxes():
     world = boxes_only(env_world())

@@ -34,7 +34,7 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from envs.wrappers import autoreset_step
+from envs.wrappers import batched_autoreset_step
 from gtrl_jax import replay as rb
 from gtrl_jax import sac
 from gtrl_common.errors import check
@@ -123,8 +123,7 @@ class Program:
         policy_action, _ = self.nets.sample_action(ts.agent.params, obs, k_act)
         random_action = jax.random.uniform(k_rand, policy_action.shape, minval=-1.0, maxval=1.0)
         action = jnp.where(ts.env_steps < c.random_steps, random_action, policy_action)
-        env_state, tr, final = jax.vmap(lambda s, a: autoreset_step(self.env, s, a))(
-            ts.env_state, action)
+        env_state, tr, final = batched_autoreset_step(self.env, ts.env_state, action)
         return key, k_upd, action, env_state, tr, final
 
     def _store(self, ts: TrainState, key, action, env_state, tr, next_obs):
