@@ -71,6 +71,11 @@ def _runner(env, nets, max_steps, jit_options):
     return _RUNNERS[key][2]
 
 
+def clear_runners() -> None:
+    """Forget the compiled rollouts _runner built."""
+    _RUNNERS.clear()
+
+
 def summarise(episodes: dict, num_seeds: int, per_seed: int, dt: float) -> list[dict]:
     """Per-evaluation-seed statistics from flat per-episode numpy arrays."""
     rows = []

@@ -3,6 +3,7 @@ study at smoke scale (every figure, report.md/.html, results.json; a re-run skip
 stages; a stopped study continues)."""
 import json
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -92,6 +93,31 @@ def test_smoke_study_end_to_end(tmp_path, capsys):
     assert cli.main(["study", "--scale", "smoke", "--out", str(out), "--no-progress"]) == 0
     assert capsys.readouterr().out.count("done already") == len(stages)
     assert np.isfinite(results["stages"]["complexity"]["models"]["got_sac"]["inference_ms_numpy"])
+    from eval import protocol                  # every stage let its compiled programs go
+    from train import loop
+    assert not loop._PROGRAMS and not protocol._RUNNERS
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self/maps").is_file(), reason="Linux /proc only")
+def test_release_compiled_gives_the_memory_maps_back():
+    """Each compiled CPU program holds memory maps; a whole demo study in one process once
+    passed vm.max_map_count (LLVM: "Cannot allocate memory"). release_compiled frees them."""
+    import jax
+    import jax.numpy as jnp
+
+    import eval.protocol  # noqa: F401 - imported by release_compiled: load before counting
+    import train.loop  # noqa: F401
+    from eval.study.core import release_compiled
+    maps = lambda: len(pathlib.Path("/proc/self/maps").read_text().splitlines())
+    fns = [jax.jit(lambda x, i=i: jnp.sin(x) * i + jnp.cos(x) ** i) for i in range(40)]
+    jnp.ones(3).block_until_ready()
+    base = maps()
+    for f in fns:
+        f(jnp.ones(64)).block_until_ready()
+    grown = maps() - base
+    assert grown >= 40                          # at least one map per compiled program
+    release_compiled()
+    assert maps() - base < grown / 4
 
 
 def test_a_folder_from_before_a_new_scale_field_still_opens(tmp_path):

@@ -291,6 +291,11 @@ def program_key(cfg) -> str:
     return json.dumps(d, sort_keys=True, default=str)
 
 
+def clear_programs() -> None:
+    """Forget the Programs get_program built (their compiled chunks go with them)."""
+    _PROGRAMS.clear()
+
+
 def get_program(cfg, mesh: Mesh | None = None) -> Program:
     """The Program of a config, built once per process: the env, the networks and the compiled
     chunk are reused by every run with an equal config (a resumed run, eval after train)."""

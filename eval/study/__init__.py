@@ -35,7 +35,7 @@ def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
     "report": path}. `overrides` change the scale's sizes ({"total_steps": 20000}; the report
     names them). GTRLError for bad input (unknown stage/scale/setting, another study's folder)."""
     from eval.study import report as report_lib
-    from eval.study.core import StageIncomplete, Study, read_json, write_json
+    from eval.study.core import StageIncomplete, Study, read_json, release_compiled, write_json
     from eval.study.scales import overrides_of, scale as get_scale
     from eval.study.stages import STAGES
 
@@ -61,10 +61,12 @@ def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
         try:
             result = STAGES[stage](study)
         except StageIncomplete as e:
+            release_compiled()
             log(f"gtrl study: {stage}: stopped at the time budget ({e}); run the same command "
                 f"again to continue")
             incomplete = stage
             break
+        release_compiled()                 # the next stage compiles its own programs
         result["wall_s"] = round(time.perf_counter() - t0, 1)
         write_json(path, result)
         log(f"gtrl study: {stage}: done in {result['wall_s']} s")

@@ -150,6 +150,8 @@ class Study:
             shutil.rmtree(run_dir)
         summary = run_lib.train(cfg, run_dir, resume=resume, init_path=None if resume else init_path,
                                 preset=self.scale.preset, deadline=self.deadline)
+        if self.scale.parallel_methods <= 1:   # (threads may still be using theirs)
+            release_compiled()
         if summary and "stopped_by" in summary:
             raise StageIncomplete(f"training {name} stopped at chunk {summary['chunk']} "
                                   f"({summary['stopped_by']})")
@@ -160,6 +162,25 @@ class Study:
         cfg = self.method_config(name)
         init = self.pretrained("got", "got", cfg.model) if name == "gtrl" else None
         return self.trained(name, cfg, init)
+
+
+def release_compiled() -> None:
+    """Drop every compiled program this process holds: the training programs, the evaluation
+    rollouts and jax's own caches. Each compiled CPU executable keeps its code in memory maps of
+    its own, and a whole study in one process (hundreds of programs) passed the kernel's limit
+    of maps per process (vm.max_map_count, 65,530 here: an LLVM "Cannot allocate memory" in the
+    demo study's generalisation stage). A program needed again compiles again (or loads from
+    the persistent compilation cache)."""
+    import gc
+
+    import jax
+
+    from eval import protocol
+    from train import loop
+    loop.clear_programs()
+    protocol.clear_runners()
+    jax.clear_caches()
+    gc.collect()
 
 
 def _field_defaults(cls) -> dict:

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from eval.study import curves as curve_lib
-from eval.study.core import LABELS, METHODS, Study, agents, read_json, write_json
+from eval.study.core import LABELS, METHODS, Study, agents, read_json, release_compiled, write_json
 from eval.figures import boxplot
 
 # The paper's numbers, beside which the study reports its own.
@@ -343,6 +343,7 @@ def generalisation(study: Study) -> dict:
         evaluated = _evaluate_methods(study, world, s.general_seeds, s.general_episodes, d,
                                       planner=world == "office")   # not trained anywhere)
         table[world] = {k: _summary_row(v) for k, v in evaluated.items()}
+        release_compiled()             # each world compiles every policy's rollout anew
     return {"trained_in": study.world, "seeds": s.general_seeds, "episodes": s.general_episodes,
             "table": table}
 
