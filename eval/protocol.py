@@ -76,6 +76,11 @@ def clear_runners() -> None:
     _RUNNERS.clear()
 
 
+def cached_runners() -> int:
+    """How many compiled rollouts _runner holds."""
+    return len(_RUNNERS)
+
+
 def summarise(episodes: dict, num_seeds: int, per_seed: int, dt: float) -> list[dict]:
     """Per-evaluation-seed statistics from flat per-episode numpy arrays."""
     rows = []

@@ -95,7 +95,7 @@ def test_smoke_study_end_to_end(tmp_path, capsys):
     assert np.isfinite(results["stages"]["complexity"]["models"]["got_sac"]["inference_ms_numpy"])
     from eval import protocol                  # every stage let its compiled programs go
     from train import loop
-    assert not loop._PROGRAMS and not protocol._RUNNERS
+    assert loop.cached_programs() == 0 and protocol.cached_runners() == 0
 
 
 @pytest.mark.skipif(not pathlib.Path("/proc/self/maps").is_file(), reason="Linux /proc only")

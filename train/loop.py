@@ -296,6 +296,11 @@ def clear_programs() -> None:
     _PROGRAMS.clear()
 
 
+def cached_programs() -> int:
+    """How many Programs get_program holds."""
+    return len(_PROGRAMS)
+
+
 def get_program(cfg, mesh: Mesh | None = None) -> Program:
     """The Program of a config, built once per process: the env, the networks and the compiled
     chunk are reused by every run with an equal config (a resumed run, eval after train)."""
