@@ -38,7 +38,9 @@ class EnvConfig:
     dt: float = 0.2
     """Control period in seconds (one env step)."""
     physics_substeps: int = 4
-    """MJX steps per control step; clearance is checked after each one."""
+    """Physics substeps per control step; clearance is checked after each one."""
+    physics: Literal["closed_form", "mjx"] = "closed_form"
+    """Substep integrator: 'closed_form' (what mjx.step does to this model's deadbeat velocity servos, qvel = target and qpos += dt qvel, without tracing the MuJoCo pipeline: compiles seconds faster) or 'mjx' (mjx.step itself)."""
     footprint_length: float = 0.6
     """Robot footprint length along its heading, metres."""
     footprint_width: float = 0.4
@@ -152,6 +154,8 @@ class EnvConfig:
         integer("max_steps", 1)
         integer("pedestrians", 0)
         check(self.channels in (1, 3), f"EnvConfig.channels must be 1 (grey) or 3 (RGB), got {self.channels!r}")
+        check(self.physics in ("closed_form", "mjx"),
+              f"EnvConfig.physics must be 'closed_form' or 'mjx', got {self.physics!r}")
         check(self.raycaster in ("analytic", "mjx"),
               f"EnvConfig.raycaster must be 'analytic' or 'mjx', got {self.raycaster!r}")
         for name in ("fov_deg", "camera_height", "v_max", "omega_max", "dt", "footprint_length",

@@ -3,7 +3,8 @@
 Pure functions of a `State` (users vmap them): `reset(key)`, `reset_to(key, pose, goal_xy)`,
 `step(state, action)`; `command(action)` maps a in [-1, 1]^2 to (v, omega). One step:
 1. (v, omega) = command(action); `physics_substeps` mjx.steps with velocity targets
-   (v cos yaw, v sin yaw, omega), yaw refreshed each substep;
+   (v cos yaw, v sin yaw, omega), yaw refreshed each substep (config.physics = 'closed_form',
+   the default: the same substep in closed form, see `integrate`);
 2. after every substep the footprint clearance is checked; at the first substep below
    `collision_margin` the robot is put back to the previous (clear) substep with zero
    velocity and the step is a collision — so the robot is never inside an obstacle;
@@ -22,6 +23,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import mujoco
 from flax import struct
 from envs.mjx_import import mjx
@@ -93,6 +95,7 @@ class NavEnv:
         self.removable = [False] + [not p.name.startswith("wall")
                                     for p in (*self.world.boxes, *self.world.cylinders)]
         self._data0 = self._initial_data()
+        self._timestep = np.float32(self.mj_model.opt.timestep)   # the MJX model's substep
 
     def _initial_data(self):
         mj_data = mujoco.MjData(self.mj_model)
@@ -249,20 +252,35 @@ class NavEnv:
                 image = jnp.where(first, repeated, image)
         return {"image": image, "goal": goal_state(pose, goal, cfg.lambda_goal)}
 
+    def integrate(self, data, ctrl):
+        """One physics substep with joint velocity targets `ctrl` (3,).
+
+        'mjx': mjx.step. 'closed_form': what that step does to this model's state variables,
+        without tracing MuJoCo's pipeline (~4 s of XLA compile per substep program on a CPU):
+        the velocity servos are deadbeat (kv = inertia / timestep, diagonal mass matrix, no
+        gravity, contacts or damping; envs/mjcf.py), so semi-implicit Euler sets qvel to the
+        target and advances qpos by timestep * qvel. Equal to mjx.step up to float32 rounding
+        (tests/test_env.py); derived fields (xpos, ...) keep their last values, as after
+        `data_at` (only the casters' static world geoms are read from them)."""
+        if self.config.physics == "mjx":
+            return mjx.step(self.mjx_model, data.replace(ctrl=ctrl))
+        h = self._timestep
+        return data.replace(qpos=data.qpos + h * ctrl, qvel=ctrl, ctrl=ctrl, time=data.time + h)
+
     def physics(self, data, v, omega, peds=None, present=None):
         """physics_substeps mjx.steps, stopping at the last clear substep. -> (data, collided, clearance).
 
         A halted robot keeps its last clear qpos with qvel = 0 (its derived fields stay those
         of the rejected substep until the next mjx.step; see `data_at`). With `peds` (already
         moved this step) a pedestrian that walked into the robot is a collision at once."""
-        cfg, model = self.config, self.mjx_model
+        cfg = self.config
         zero3 = jnp.zeros(3, jnp.float32)
 
         def substep(carry, _):
             d, stopped, clear = carry
             yaw = d.qpos[2]
             ctrl = jnp.stack([v * jnp.cos(yaw), v * jnp.sin(yaw), omega]).astype(jnp.float32)
-            nd = mjx.step(model, d.replace(ctrl=ctrl))
+            nd = self.integrate(d, ctrl)
             new_clear = self.clearance(nd.qpos, peds, present)
             hit = ~stopped & (new_clear < cfg.collision_margin)
             halt = stopped | hit

@@ -58,6 +58,7 @@ def test_reward_hand_computed():
     ("raycaster", "optix", "raycaster"), ("goal_min_distance", 20.0, "goal_max_distance"),
     ("camera_forward", 0.5, "inside the footprint"), ("start_clearance", 0.01, "collision_margin"),
     ("max_steps", 0, "max_steps"), ("image_noise_std", -0.1, "image_noise_std"),
+    ("physics", "brax", "physics"),
     ("dt", float("nan"), "finite"), ("frames", 1.5, "frames"), ("bogus_field", 1, "unknown EnvConfig"),
 ])
 def test_bad_config_values_raise(field, value, message):
@@ -294,3 +295,42 @@ def test_reset_to_checks_concrete_poses_and_goals():
     env.check_episode([-5.5, -2.5, 0.0], [3.0, 2.0])          # free start, free goal
     # under jit nothing can be checked: no error (the caller checks on the host first)
     jax.eval_shape(lambda p, g: env.reset_to(key, p, g).obs, jnp.zeros(3), jnp.array([100.0, 2.0]))
+
+
+def test_closed_form_physics_equals_mjx_step():
+    """config.physics='closed_form' (the default) against mjx.step, the reference: one substep
+    from random states and controls (qpos, qvel, ctrl, time), then 40 steps of 32 envs with
+    random actions through walls (the same poses to float32 rounding, the same flags)."""
+    from envs.mjx_import import mjx
+    world = env_world()
+    kw = dict(image_width=8, image_height=6, image_noise_std=0.0)
+    closed, ref = make_env(world, **kw), make_env(world, physics="mjx", **kw)
+    assert closed.config.physics == "closed_form"
+    rng = np.random.default_rng(0)
+    d0 = closed.data_at(jnp.asarray([1.0, -2.0, 0.3]))
+    for _ in range(5):
+        d = d0.replace(qpos=jnp.asarray(rng.uniform(-3, 3, 3), jnp.float32),
+                       qvel=jnp.asarray(rng.uniform(-2, 2, 3), jnp.float32),
+                       time=jnp.float32(rng.uniform(0, 9)))
+        ctrl = jnp.asarray(rng.uniform(-2, 2, 3), jnp.float32)
+        a, b = closed.integrate(d, ctrl), mjx.step(ref.mjx_model, d.replace(ctrl=ctrl))
+        for field in ("qpos", "qvel", "ctrl", "time"):
+            np.testing.assert_allclose(np.asarray(getattr(a, field)), np.asarray(getattr(b, field)),
+                                       rtol=1e-6, atol=1e-6, err_msg=field)
+
+    def rollout(env, keys, actions):
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.info["pose"], s.info["collision"], s.done, s.reward)
+        return jax.lax.scan(body, jax.vmap(env.reset)(keys), actions)[1]
+
+    keys = jax.random.split(jax.random.key(3), 32)
+    actions = jax.random.uniform(jax.random.key(4), (40, 32, 2), minval=-1.0, maxval=1.0)
+    actions = actions.at[..., 0].set(1.0)          # full speed: many runs end at a wall
+    (pa, ca, da, ra), (pb, cb, db, rb) = (jax.jit(rollout, static_argnums=0)(e, keys, actions)
+                                          for e in (closed, ref))
+    assert float(ca.sum()) > 5                     # collisions were part of it
+    np.testing.assert_array_equal(np.asarray(ca), np.asarray(cb))
+    np.testing.assert_array_equal(np.asarray(da), np.asarray(db))
+    np.testing.assert_allclose(np.asarray(pa), np.asarray(pb), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(ra), np.asarray(rb), atol=2e-4)
