@@ -11,7 +11,8 @@
 # profile (XLA cost analysis + device-kernel trace of the SAC update, then PROFILE_VARIANTS),
 # study (the paper-scale study stages of STUDY_ARGS, e.g. "--stages methods --budget-minutes 8"),
 # planner (the DWA baseline on the fixed 20 x 50 evaluation sets of PLANNER_WORLDS),
-# envdr (env throughput with domain randomisation and with 8 pedestrians),
+# envdr (env throughput with domain randomisation and with 8 pedestrians), envmjx (ENV_ARGS
+# with physics=mjx: mjx.step instead of the closed-form substep),
 # tts (bench/time_to_success.py: wall time until a preset reaches a success rate, TTS_ARGS).
 set -u
 OUT=${OUT:-/tmp/gpu_all}
@@ -68,6 +69,8 @@ for s in $STEPS; do
              done ;;
     study) step study "${STUDY_CAP:-500}" python3 -m train.cli study --scale paper \
              --out "$STAGE/study_paper" --no-progress $STUDY_ARGS ;;
+    envmjx) step env_mjx "${ENV_CAP:-150}" python3 -m train.cli bench-env $ENV_ARGS --set physics=mjx \
+              --json "$STAGE/env_throughput_gpu_mjx_physics.json" ;;
     envdr) for v in "--randomize" "--set pedestrians=8"; do    # the cost of DR and of a crowd
              step "env_$(echo "$v" | tr -dc a-z0-9)" "${ENV_CAP:-150}" python3 -m train.cli \
                bench-env --n-envs 1024 4096 --sizes 160x120 80x60 --raycasters analytic \
@@ -80,7 +83,7 @@ for s in $STEPS; do
                step "planner_$w" "${PLANNER_CAP:-150}" python3 -m train.cli baseline --world "$w" \
                  --batch 1000 --json "$STAGE/baseline_dwa_$w.json"
              done ;;
-    *) echo "unknown step $s (env, train, gvv, profile, study, planner, envdr, tts)" | tee -a "$OUT/summary.txt" ;;
+    *) echo "unknown step $s (env, envmjx, train, gvv, profile, study, planner, envdr, tts)" | tee -a "$OUT/summary.txt" ;;
   esac
 done
 true
