@@ -13,7 +13,8 @@
 # planner (the DWA baseline on the fixed 20 x 50 evaluation sets of PLANNER_WORLDS),
 # envdr (env throughput with domain randomisation and with 8 pedestrians), envmjx (ENV_ARGS
 # with physics=mjx: mjx.step instead of the closed-form substep),
-# tts (bench/time_to_success.py: wall time until a preset reaches a success rate, TTS_ARGS).
+# tts (bench/time_to_success.py: wall time until a preset reaches a success rate, TTS_ARGS),
+# compile (bench/compile_time.py: cold compile seconds of the chunk per physics, COMPILE_ARGS).
 set -u
 OUT=${OUT:-/tmp/gpu_all}
 STAGE=$(mktemp -d)
@@ -22,6 +23,7 @@ ENV_ARGS=${ENV_ARGS:---n-envs 1 64 1024 4096 --sizes 160x120 80x60 --raycasters 
 --steps 20 --repeats 3 --breakdown --mjx-max-envs 1024 --max-seconds 90}
 TRAIN_ARGS=${TRAIN_ARGS:---seeds 1,5,32 --layouts shared,separate --paper-steps 2000 --budget-s 150}
 GVV_ARGS=${GVV_ARGS:---total-steps 5000 --budget-s 170}
+COMPILE_ARGS=${COMPILE_ARGS:---presets paper --seeds 5 --set two_encoder_passes=True model.dtype=bfloat16}
 PROFILE_ARGS=${PROFILE_ARGS:---preset paper --seeds 1,5 --trace}
 TTS_ARGS=${TTS_ARGS:---preset fast --gtrl --max-minutes 4}
 # Further profile runs, ';'-separated lists of overrides, each its own invocation (5 seeds).
@@ -77,13 +79,15 @@ for s in $STEPS; do
                --steps 20 --repeats 3 --max-seconds 90 $v \
                --json "$STAGE/env_throughput_gpu_$(echo "$v" | tr -dc a-z0-9).json"
            done ;;
+    compile) step compile "${COMPILE_CAP:-150}" python3 bench/compile_time.py $COMPILE_ARGS \
+               --out "$STAGE/compile_time_gpu.json" ;;
     tts) step tts "${TTS_CAP:-300}" python3 bench/time_to_success.py $TTS_ARGS \
            --out "$STAGE/time_to_success.json" ;;
     planner) for w in ${PLANNER_WORLDS:-lab office}; do
                step "planner_$w" "${PLANNER_CAP:-150}" python3 -m train.cli baseline --world "$w" \
                  --batch 1000 --json "$STAGE/baseline_dwa_$w.json"
              done ;;
-    *) echo "unknown step $s (env, envmjx, train, gvv, profile, study, planner, envdr, tts)" | tee -a "$OUT/summary.txt" ;;
+    *) echo "unknown step $s (env, envmjx, train, gvv, profile, study, planner, envdr, tts, compile)" | tee -a "$OUT/summary.txt" ;;
   esac
 done
 true
