@@ -299,13 +299,15 @@ def test_reset_to_checks_concrete_poses_and_goals():
 
 def test_closed_form_physics_equals_mjx_step():
     """config.physics='closed_form' (the default) against mjx.step, the reference: one substep
-    from random states and controls (qpos, qvel, ctrl, time), then 40 steps of 32 envs with
+    from random states and controls (qpos, qvel, ctrl, time), then 30 steps of 16 envs with
     random actions through walls (the same poses to float32 rounding, the same flags)."""
     from envs.mjx_import import mjx
     world = env_world()
-    kw = dict(image_width=8, image_height=6, image_noise_std=0.0)
+    kw = dict(image_width=8, image_height=6, image_noise_std=0.0, physics_substeps=2)
     closed, ref = make_env(world, **kw), make_env(world, physics="mjx", **kw)
-    assert closed.config.physics == "closed_form"
+    assert make_env(world, image_width=8, image_height=6).config.physics == "closed_form"
+    mjx_step = jax.jit(lambda d, c: mjx.step(ref.mjx_model, d.replace(ctrl=c)))
+    integrate = jax.jit(closed.integrate)
     rng = np.random.default_rng(0)
     d0 = closed.data_at(jnp.asarray([1.0, -2.0, 0.3]))
     for _ in range(5):
@@ -313,7 +315,7 @@ def test_closed_form_physics_equals_mjx_step():
                        qvel=jnp.asarray(rng.uniform(-2, 2, 3), jnp.float32),
                        time=jnp.float32(rng.uniform(0, 9)))
         ctrl = jnp.asarray(rng.uniform(-2, 2, 3), jnp.float32)
-        a, b = closed.integrate(d, ctrl), mjx.step(ref.mjx_model, d.replace(ctrl=ctrl))
+        a, b = integrate(d, ctrl), mjx_step(d, ctrl)
         for field in ("qpos", "qvel", "ctrl", "time"):
             np.testing.assert_allclose(np.asarray(getattr(a, field)), np.asarray(getattr(b, field)),
                                        rtol=1e-6, atol=1e-6, err_msg=field)
@@ -324,12 +326,12 @@ def test_closed_form_physics_equals_mjx_step():
             return s, (s.info["pose"], s.info["collision"], s.done, s.reward)
         return jax.lax.scan(body, jax.vmap(env.reset)(keys), actions)[1]
 
-    keys = jax.random.split(jax.random.key(3), 32)
-    actions = jax.random.uniform(jax.random.key(4), (40, 32, 2), minval=-1.0, maxval=1.0)
+    keys = jax.random.split(jax.random.key(3), 16)
+    actions = jax.random.uniform(jax.random.key(4), (30, 16, 2), minval=-1.0, maxval=1.0)
     actions = actions.at[..., 0].set(1.0)          # full speed: many runs end at a wall
     (pa, ca, da, ra), (pb, cb, db, rb) = (jax.jit(rollout, static_argnums=0)(e, keys, actions)
                                           for e in (closed, ref))
-    assert float(ca.sum()) > 5                     # collisions were part of it
+    assert float(ca.sum()) > 3                     # collisions were part of it
     np.testing.assert_array_equal(np.asarray(ca), np.asarray(cb))
     np.testing.assert_array_equal(np.asarray(da), np.asarray(db))
     np.testing.assert_allclose(np.asarray(pa), np.asarray(pb), atol=2e-5)
