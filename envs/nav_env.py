@@ -227,7 +227,9 @@ class NavEnv:
 
         Only the state variables qpos/qvel/ctrl/time are set — derived fields (xpos, ...) are
         those of the last mjx.step (or of the model's reference pose) and refresh at the next
-        one; the world's geoms are static, so their poses in it are always valid."""
+        one (physics='mjx'; the closed form never refreshes them, and nothing reads the robot's:
+        the casters exclude its body); the world's geoms are static, so their poses in it are
+        always valid."""
         base = self._data0 if data is None else data
         z = jnp.zeros(3, jnp.float32)
         pick = lambda new, old: jnp.where(where, new, old)
