@@ -40,7 +40,7 @@ class EnvConfig:
     physics_substeps: int = 4
     """Physics substeps per control step; clearance is checked after each one."""
     physics: Literal["closed_form", "mjx"] = "closed_form"
-    """Substep integrator: 'closed_form' (what mjx.step does to this model's deadbeat velocity servos, qvel = target and qpos += dt qvel, without tracing the MuJoCo pipeline: compiles seconds faster) or 'mjx' (mjx.step itself)."""
+    """Substep integrator: 'closed_form' (what mjx.step does to this model's deadbeat velocity servos, qvel = target and qpos += substep * qvel, without tracing the MuJoCo pipeline: compiles seconds faster) or 'mjx' (mjx.step itself)."""
     footprint_length: float = 0.6
     """Robot footprint length along its heading, metres."""
     footprint_width: float = 0.4

@@ -270,10 +270,10 @@ class NavEnv:
         return data.replace(qpos=data.qpos + h * ctrl, qvel=ctrl, ctrl=ctrl, time=data.time + h)
 
     def physics(self, data, v, omega, peds=None, present=None):
-        """physics_substeps mjx.steps, stopping at the last clear substep. -> (data, collided, clearance).
+        """physics_substeps substeps (`integrate`), stopping at the last clear one. -> (data, collided, clearance).
 
-        A halted robot keeps its last clear qpos with qvel = 0 (its derived fields stay those
-        of the rejected substep until the next mjx.step; see `data_at`). With `peds` (already
+        A halted robot keeps its last clear qpos with qvel = 0 (its derived fields are not
+        refreshed; see `data_at`). With `peds` (already
         moved this step) a pedestrian that walked into the robot is a collision at once."""
         cfg = self.config
         zero3 = jnp.zeros(3, jnp.float32)
