@@ -36,14 +36,10 @@ def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json
     randomisation of envs.randomization.ranges(...), or pedestrians)."""
     from envs import make_env
     from gtrl_jax.networks import make_networks
-    from train import train_config as tc
-    from train.checkpoint import Checkpoints
     from train.loop import fast_compile_options
+    from train.policies import load_agents
 
-    ckpts = Checkpoints(run_dir, read_only=True)
-    params, meta = ckpts.restore_params(chunk)
-    ckpts.close()
-    cfg = tc.from_dict(meta["config"])
+    params, cfg, meta = load_agents(run_dir, chunk)
     world = world or cfg.world
     env_cfg = cfg.env
     if env_overrides:

@@ -15,6 +15,7 @@ Parameters are saved as an .npz of '/'-joined names plus a `__meta__` JSON (form
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import flax.linen as nn
 import jax
@@ -24,6 +25,7 @@ from gtrl_jax import policy_file
 from gtrl_jax.encoders import Conv, Linear, check_observation, dummy_observation
 from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
+from gtrl_jax.networks import jit_once
 
 FORMAT = policy_file.CIL_FORMAT
 
@@ -61,7 +63,13 @@ class CILPolicy:
         return CILNet(self.config, tuple(self.image_shape))
 
     def init(self, key) -> dict:
-        return {"cil": self.net.init(key, dummy_observation(self.config, self.image_shape))["params"]}
+        """Fresh parameters, in one compiled program (as Networks.init)."""
+        return self._init_program(key)
+
+    @functools.cached_property
+    def _init_program(self):
+        obs = dummy_observation(self.config, self.image_shape)
+        return jit_once(lambda k: {"cil": self.net.init(k, obs)["params"]})
 
     def deterministic_action(self, params, obs):
         return self.net.apply({"params": params["cil"]}, obs)
@@ -88,7 +96,8 @@ def load(path) -> tuple[dict, ModelConfig, dict]:
     except policy_file.PolicyFileError as e:
         raise GTRLError(str(e)) from None
     cfg = ModelConfig(**policy_file.model_fields(meta))
-    template = CILPolicy(cfg, policy_file.image_shape(meta)).init(jax.random.PRNGKey(0))
+    template = jax.eval_shape(CILPolicy(cfg, policy_file.image_shape(meta)).init,
+                              jax.random.PRNGKey(0))
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []
     for key_path, leaf in flat:

@@ -40,6 +40,7 @@ does not. None (default) gives exactly today's programs.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import flax.linen as nn
 import jax
@@ -89,6 +90,20 @@ class TwinCritic(nn.Module):
         return QHead(self.cfg, name="q1")(x), QHead(self.cfg, name="q2")(x)
 
 
+def jit_once(fn):
+    """jax.jit for a program that runs once (parameter and optimiser initialisation): one
+    program compiled without backend optimisation. Run eagerly, Flax's initialisers compile a
+    small XLA program per parameter shape (about 8 s of a smoke study's CPU time); fully
+    optimised, the single program takes 2-4 times longer to compile than this. Called while
+    tracing (inside jit, vmap, eval_shape) it is plain `fn`, part of the caller's program."""
+    compiled = jax.jit(fn, compiler_options={"xla_backend_optimization_level": 0})
+
+    def call(*args):
+        traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(args))
+        return fn(*args) if traced else compiled(*args)
+    return call
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Networks:
     """Stateless bundle of the Flax modules; all parameters live in the dict `init` returns."""
@@ -114,6 +129,13 @@ class Networks:
 
     def init(self, key) -> dict:
         """Fresh parameters; the same key gives the same parameters."""
+        return self._init_program(key)
+
+    @functools.cached_property
+    def _init_program(self):
+        return jit_once(self._fresh_params)
+
+    def _fresh_params(self, key) -> dict:
         k_enc, k_actor, k_critic, k_cenc = jax.random.split(key, 4)
         obs = dummy_observation(self.config, self.image_shape)
         action = jnp.zeros((1, self.config.action_dim), jnp.float32)

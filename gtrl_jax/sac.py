@@ -19,6 +19,10 @@ from gtrl_jax import losses
 from gtrl_common.errors import check
 
 
+# The float32 scalars `update` reports (fixed, so that callers know their shapes untraced).
+METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy")
+
+
 @dataclasses.dataclass(frozen=True)
 class SACHyper:
     """The optimisation numbers of one SAC update (a view of TrainConfig)."""
@@ -134,8 +138,9 @@ def update(state: SACState, batch, key, nets, h: SACHyper):
     do_move = (updates % h.target_every) == 0
     target_params = jax.tree_util.tree_map(lambda m, t: jnp.where(do_move, m, t), moved,
                                            state.target_params)
-    metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "alpha_loss": t_loss,
-               "alpha": alpha, "q": jnp.mean(c_aux["q"]), "entropy": -jnp.mean(logp)}
+    metrics = dict(zip(METRICS, (c_loss, a_loss, t_loss, alpha, jnp.mean(c_aux["q"]),
+                                 -jnp.mean(logp))))
+    metrics = {k: v.astype(jnp.float32) for k, v in metrics.items()}
     return SACState(params=params, target_params=target_params, actor_opt=actor_opt,
                     critic_opt=critic_opt, alpha_opt=alpha_opt, log_alpha=log_alpha,
                     updates=updates), metrics

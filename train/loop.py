@@ -97,15 +97,22 @@ class Program:
                             bc_weight=c.bc_weight, bc_decay=c.bc_decay)
 
     # ---- one agent ---------------------------------------------------------------------
-    def _init_one(self, key, init_params=None, use_init=False) -> TrainState:
+    def _reset_one(self, key):
+        """The fresh env states of one seed. `init` runs it as a program of its own: it does
+        not depend on the model, so runs that share an env (the study's methods, the ablation)
+        share its compiled program through the persistent compilation cache."""
+        k_env = jax.random.split(key, 3)[1]
+        return jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
+
+    def _init_one(self, key, init_params=None, use_init=False, env_state=None) -> TrainState:
         c, m, e = self.cfg, self.cfg.model, self.cfg.env
-        k_params, k_env, k_run = jax.random.split(key, 3)
+        k_params, _, k_run = jax.random.split(key, 3)        # the middle key: _reset_one's
         params = self.nets.init(k_params)
         if init_params is not None:          # pre-trained encoder/actor, the same for every seed
             params = {**params, **jax.tree_util.tree_map(
                 lambda pre, own: jnp.where(use_init, pre, own), init_params,
                 {k: params[k] for k in init_params})}
-        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, c.num_envs))
+        env_state = self._reset_one(key) if env_state is None else env_state
         replay = rb.init(c.buffer_size, c.num_envs, (e.image_height, e.image_width, e.channels),
                          m.goal_dim, m.action_dim, stack=e.frames)
         zeros = jnp.zeros((c.num_envs,), jnp.float32)
@@ -183,11 +190,11 @@ class Program:
         ready = ready & (c.updates_per_step > 0)
         if c.updates_per_step == 0:
             return ts, {**ep, "updated": ready}
-        upd_shape = jax.eval_shape(jax.vmap(self.sac_updates), ts.agent, ts.replay, k_upd, ready)[1]
+        # (the metrics' shapes are known: no eval_shape, which would trace the update twice)
         agent, upd = jax.lax.cond(
             jnp.any(ready),
             lambda a: jax.vmap(self.sac_updates)(a, ts.replay, k_upd, ready),
-            lambda a: (a, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), upd_shape)),
+            lambda a: (a, {k: jnp.zeros(ready.shape, jnp.float32) for k in sac.METRICS}),
             ts.agent)
         return ts.replace(agent=agent), {**ep, **upd, "updated": ready}
 
@@ -199,7 +206,7 @@ class Program:
                                                           "collision", "timeout", "length_sum",
                                                           "path_sum")}
         n = jnp.maximum(jnp.sum(updated, axis=0), 1)
-        for k in ("critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy"):
+        for k in sac.METRICS:
             if k in per:
                 mean = jnp.sum(jnp.where(updated, per[k], 0.0), axis=0) / n
                 metrics[k] = jnp.where(jnp.any(updated, axis=0), mean, jnp.nan)
@@ -223,8 +230,10 @@ class Program:
         if "init" not in self.compiled:
             # Explicit out_shardings commit the state to its devices, exactly as a restored
             # checkpoint is: the chunk then compiles once for both (no recompile on resume).
-            fn = jax.vmap(self._init_one, in_axes=(0, None, None))
+            fn = jax.vmap(self._init_one, in_axes=(0, None, None, 0))
             shardings = jax.tree_util.tree_map(lambda a: a.sharding, self.abstract_state())
+            self.compiled["reset"] = jax.jit(jax.vmap(self._reset_one),
+                                             out_shardings=shardings.env_state, **self.jit_options)
             self.compiled["init"] = jax.jit(fn, out_shardings=shardings, **self.jit_options)
         # Always the same argument structure (placeholder zeros + flag when there is no
         # pre-trained file), so --init does not compile a second init program.
@@ -233,7 +242,8 @@ class Program:
             shapes = jax.eval_shape(self.nets.init, jax.random.PRNGKey(0))
             init_params = {k: jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype),
                                                      shapes[k]) for k in ("encoder", "actor")}
-        return self.compiled["init"](keys, init_params, np.bool_(use_init))
+        env_state = self.compiled["reset"](keys)
+        return self.compiled["init"](keys, init_params, np.bool_(use_init), env_state)
 
     def abstract_state(self):
         """Shapes, dtypes and shardings of the state (for checkpoint restore)."""

@@ -3,6 +3,7 @@ of a checkpoint, its export to a policy file and its JAX twin, and imitation pol
 
     params = load_pretrained("policy.npz", cfg.model, cfg.env, template)   # a run's start
     params, cfg, meta = load_agent("runs/x", chunk=None, agent=0)         # numpy arrays
+    params, cfg, meta = load_agents("runs/x", chunk=None)                 # every agent, axis 0
     meta = export_agent("runs/x", None, 0, "policy.npz")                   # = `gtrl export`
     twin = jax_policy("runs/x")                                            # JaxPolicy
     policy, params, model_cfg, meta = load_imitation_policy("pretrain/")   # policy.npz / cil.npz
@@ -73,9 +74,9 @@ def load_pretrained(path, model_cfg, camera, template: dict) -> dict:
     return out
 
 
-def load_agent(run_dir, chunk: int | None, agent: int):
-    """(params of one agent as numpy arrays, TrainConfig, checkpoint meta) from a run's
-    checkpoint (the newest when chunk is None)."""
+def load_agents(run_dir, chunk: int | None):
+    """(params of every agent as numpy arrays with a leading agent axis, TrainConfig,
+    checkpoint meta) from a run's checkpoint (the newest when chunk is None)."""
     from train import train_config
 
     ckpts = Checkpoints(run_dir, read_only=True)
@@ -83,11 +84,19 @@ def load_agent(run_dir, chunk: int | None, agent: int):
         params, meta = ckpts.restore_params(chunk)
     finally:
         ckpts.close()
-    cfg = train_config.from_dict(meta["config"])
+    # numpy, so that picking an agent is a view (indexing a jax array compiles a slice
+    # program per parameter shape)
+    return jax.tree_util.tree_map(np.asarray, params), train_config.from_dict(meta["config"]), meta
+
+
+def load_agent(run_dir, chunk: int | None, agent: int):
+    """(params of one agent as numpy arrays, TrainConfig, checkpoint meta) from a run's
+    checkpoint (the newest when chunk is None)."""
+    params, cfg, meta = load_agents(run_dir, chunk)
     if not 0 <= agent < cfg.seeds:
         raise GTRLError(f"agent/seed index {agent} out of range: the run trained {cfg.seeds} "
                         f"agent(s), indices 0..{cfg.seeds - 1}")
-    return jax.tree_util.tree_map(lambda x: np.asarray(x[agent]), params), cfg, meta
+    return jax.tree_util.tree_map(lambda x: x[agent], params), cfg, meta
 
 
 def export_agent(run_dir, chunk: int | None, agent: int, out) -> dict:

@@ -127,6 +127,7 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     import jax.numpy as jnp
     import optax
 
+    from gtrl_jax.networks import jit_once
     from train import demos as demos_io
 
     if kind not in KINDS:
@@ -146,7 +147,7 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     goal = jnp.asarray(demos.goal, jnp.float32)
     action = jnp.asarray(demos.action, jnp.float32)
     tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(cfg.learning_rate))
-    opt_state = tx.init(params)
+    opt_state = jit_once(tx.init)(params)      # one program, not one per parameter shape
 
     def sq_err(p, idx):
         pred = policy.deterministic_action(p, _batch_obs(frames, stack_idx, goal, idx))

@@ -196,12 +196,11 @@ def _field_defaults(cls) -> dict:
 
 def agents(run_dir) -> list[tuple[dict, object]]:
     """[(params, TrainConfig)] of every agent of a run's newest checkpoint."""
-    from train.policies import load_agent
-    params, cfg, _ = load_agent(run_dir, None, 0)
-    out = [(params, cfg)]
-    for a in range(1, cfg.seeds):
-        out.append((load_agent(run_dir, None, a)[0], cfg))
-    return out
+    import jax
+
+    from train.policies import load_agents
+    params, cfg, _ = load_agents(run_dir, None)         # one restore for all agents
+    return [(jax.tree_util.tree_map(lambda x, a=a: x[a], params), cfg) for a in range(cfg.seeds)]
 
 
 def write_json(path, obj) -> None:
