@@ -219,3 +219,36 @@ def test_bfloat16_compute_keeps_float32_params_and_tracks_float32():
     twin = JaxPolicy(params, f32.model, f32.image_shape, v_max=1.0, omega_max=math.pi / 2)
     np.testing.assert_allclose(twin.act_normalized(np.asarray(obs["image"][0]),
                                                    np.asarray(obs["goal"][0])), a32[0], atol=1e-6)
+
+
+def _xla_compiles(fn):
+    """fn()'s result and how many XLA programs it compiled (jax's compile log)."""
+    import logging
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    log = logging.getLogger("jax._src.dispatch")
+    log.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            out = fn()
+    finally:
+        log.removeHandler(handler)
+    return out, sum("Finished XLA compilation" in r.getMessage() for r in records)
+
+
+def test_init_outside_jit_is_one_program_not_one_per_parameter_shape():
+    """Run eagerly, Flax's initialisers compile an XLA program per parameter shape (dozens;
+    bench/compile_census.py found ~45 s of a smoke study in them). Sizes no other test uses,
+    so that no program of theirs is cached in this process."""
+    cfg = spec(**{**TINY, "dim": 20, "head_dim": 10, "mlp_dim": 36, "actor_hidden": (28,),
+                  "critic_hidden": (26, 14), "critic_layout": "separate"})
+    nets = make_networks(cfg.model, cfg.image_shape)
+    params, n = _xla_compiles(lambda: nets.init(jax.random.PRNGKey(7)))
+    assert n <= 3, f"{n} XLA compiles for one init"
+    assert len(jax.tree.leaves(params)) > 30          # a real parameter tree, drawn ...
+    traced = jax.jit(nets.init)(jax.random.PRNGKey(7))  # ... as inside a training program
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7),
+                 params, traced)
+    assert jax.tree.map(lambda a: a.shape, jax.eval_shape(nets.init, jax.random.PRNGKey(0))) \
+        == jax.tree.map(lambda a: a.shape, params)
