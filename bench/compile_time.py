@@ -40,7 +40,8 @@ def measure(preset: str, physics: str, seeds: int, overrides: dict) -> dict:
                    {**overrides["env"], "physics": physics}, overrides["model"])
     prog = loop.get_program(cfg)
     state = prog.abstract_state()
-    chunk = _lower_compile(prog.chunk_program, state, donate_argnums=0, **prog.jit_options)
+    chunk = _lower_compile(prog.chunk_program, state, prog.schedule(), donate_argnums=0,
+                           **prog.jit_options)
     env, n = prog.env, cfg.num_envs
     keys = jax.random.split(jax.random.PRNGKey(0), n)
     env_state = jax.eval_shape(jax.vmap(env.reset), keys)

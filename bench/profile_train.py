@@ -116,7 +116,7 @@ def profile(preset: str, seeds: int, updates: int, repeats: int, chunk: bool, tr
             out["trace_updates"] = trace_summary(d, trace_calls, updates)
     if chunk:
         t0 = time.perf_counter()
-        compiled_chunk = jax.jit(prog.chunk_program).lower(state).compile()
+        compiled_chunk = jax.jit(prog.chunk_program).lower(state, prog.schedule()).compile()
         out["compile_chunk_s"] = time.perf_counter() - t0
         out["hlo_chunk"] = hlo_counts(compiled_chunk)
     return out

@@ -280,36 +280,40 @@ def noisy_action(key, clean, noise_std):
     return jnp.clip(clean + noise_std * jax.random.normal(key, clean.shape), -1.0, 1.0)
 
 
-def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, record: bool = False):
+def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, record: bool = False,
+            slots: int | None = None):
     """One expert episode per key ((N, 2) keys, start/goal from env.reset(key)), no auto-reset.
 
     Returns per-episode 'outcome' (1 success, 2 collision, 3 time-out, 0 unfinished), 'steps',
     'path_length', 'return', and with record=True per-step (T, N, ...) 'frame' (newest frame,
     uint8), 'goal' (the goal state of that same observation), 'action' (clean expert label)
-    and 'active' (the step belongs to the episode)."""
+    and 'active' (the step belongs to the episode). `slots`: see envs.rollout.run_episodes
+    (all at once by default: the goal field each episode starts with costs more than its steps)."""
     jax, _ = _jax()
     from envs.rollout import run_episodes
 
     env = env.unwrapped
     ch = env.config.channels
 
-    start = jax.vmap(env.reset)(keys)
-    fields = jax.vmap(expert.field)(start.info["goal_xy"])
-    noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
+    def begin(key):                 # the episode's goal field and noise key ride in info
+        state = env.reset(key)
+        return state.replace(info={**state.info, "expert_field": expert.field(state.info["goal_xy"]),
+                                   "noise_key": jax.random.fold_in(key, 0x5EED)})
 
     def policy(state, t):
-        clean = jax.vmap(expert.action)(fields, state.info["pose"], state.info["goal_xy"],
-                                        state.info.get("peds"))
+        clean = jax.vmap(expert.action)(state.info["expert_field"], state.info["pose"],
+                                        state.info["goal_xy"], state.info.get("peds"))
         if noise_std <= 0:
             return clean, clean
-        k = jax.vmap(lambda kk: jax.random.fold_in(kk, t))(noise_keys)
+        k = jax.vmap(jax.random.fold_in)(state.info["noise_key"], t)
         return jax.vmap(lambda kk, a: noisy_action(kk, a, noise_std))(k, clean), clean
 
     def record_step(state, clean):
         return {"frame": _to_uint8(state.obs["image"][..., -ch:]), "goal": state.obs["goal"],
                 "action": clean}
 
-    return run_episodes(env, keys, max_steps, policy, record_step if record else None, start)
+    return run_episodes(env, keys, max_steps, policy, record_step if record else None, begin,
+                        slots)
 
 
 def _to_uint8(image):

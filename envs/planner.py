@@ -674,28 +674,32 @@ class _CarryPlanner:
         return nxt.replace(info={**nxt.info, "planner": pstate})
 
 
-def rollout(env, planner: DWAPlanner, keys, max_steps: int, record_poses: bool = False) -> dict:
+def rollout(env, planner: DWAPlanner, keys, max_steps: int, record_poses: bool = False,
+            slots: int | None = None) -> dict:
     """One planner episode per key ((N, 2) keys, start/goal from env.reset(key)), no auto-reset.
 
     Returns per-episode 'outcome' (1 success, 2 collision, 3 time-out, 0 unfinished), 'steps',
     'path_length', 'return' (and the rest of envs.rollout.run_episodes' result); with
     record_poses also 'pose' (T, N, 3) and 'active' (T, N), the pose before each step. The
-    laser noise of step t comes from fold_in(fold_in(key, 0x1A5E), t)."""
+    laser noise of step t comes from fold_in(fold_in(key, 0x1A5E), t). `slots`: see
+    envs.rollout.run_episodes (without record_poses)."""
     jax, _ = _jax()
     from envs.rollout import run_episodes
 
     env = env.unwrapped
-    start = jax.vmap(env.reset)(keys)
-    start = start.replace(info={**start.info, "planner": jax.vmap(planner.init)(start)})
-    scan_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x1A5E))(keys)
+
+    def begin(key):                 # the episode's planner state and laser-noise key ride in info
+        state = env.reset(key)
+        return state.replace(info={**state.info, "planner": planner.init(state),
+                                   "laser_key": jax.random.fold_in(key, 0x1A5E)})
 
     def policy(state, t):
-        k = jax.vmap(lambda kk: jax.random.fold_in(kk, t))(scan_keys)
+        k = jax.vmap(jax.random.fold_in)(state.info["laser_key"], t)
         a, pstate = jax.vmap(planner.action)(state, state.info["planner"], k)
         return (a, pstate), a
 
     record = (lambda state, _: {"pose": state.info["pose"]}) if record_poses else None
-    return run_episodes(_CarryPlanner(env), keys, max_steps, policy, record, start)
+    return run_episodes(_CarryPlanner(env), keys, max_steps, policy, record, begin, slots)
 
 
 PLANNERS = ("dwa",)

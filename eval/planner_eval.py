@@ -18,23 +18,30 @@ def evaluate_planner(env, planner, world: str, num_seeds: int = 20, episodes: in
                      batch: int = 250, jit_options: dict | None = None, keep_paths: int = 0) -> dict:
     """The planner on the fixed evaluation set of `world` (mirrors eval.evaluate.evaluate_expert).
 
-    Episodes run `batch` at a time (the last batch is padded, so one compilation serves all).
+    Episodes run `batch` at a time (the last batch is padded, so one compilation serves all),
+    or on a CPU all through one queue of envs (envs.rollout.default_slots).
     Returns the protocol's layout: world, num_seeds, episodes_per_seed, per_seed rows, summary
     (mean/std over seeds), plus unfinished_episodes and the start poses/goals; with keep_paths
     also 'paths': the driven poses (x, y, yaw) of the first keep_paths episodes."""
     from envs.planner import rollout
+    from envs.rollout import default_slots
 
     keys = protocol.evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
     max_steps = env.config.max_steps
+    # on a CPU a queue of envs (no idle steps after an episode's end) runs the whole set
+    slots = keys.shape[0] if keep_paths > 0 else default_slots(keys.shape[0])
 
     def run(k):
-        out = rollout(env, planner, k, max_steps, record_poses=keep_paths > 0)
+        out = rollout(env, planner, k, max_steps, record_poses=keep_paths > 0,
+                      slots=slots if slots < keys.shape[0] else None)
         if keep_paths > 0:                       # poses episode-first, as every other array
             out["pose"] = jnp.swapaxes(out["pose"], 0, 1)
             del out["active"]
         return out
 
-    out = protocol.run_in_batches(jax.jit(run, **(jit_options or {})), keys, batch)
+    run = jax.jit(run, **(jit_options or {}))
+    out = (jax.tree_util.tree_map(np.asarray, run(keys)) if slots < keys.shape[0]
+           else protocol.run_in_batches(run, keys, batch))
     res = {**protocol.result(out, world, num_seeds, episodes, env.config.dt),
            "outcome": out["outcome"].tolist()}
     if keep_paths > 0:

@@ -3,9 +3,9 @@
 For a world, evaluation seed s (0..num_seeds-1) and episode e (0..episodes-1), the episode
 starts from `env.reset(evaluation_key(world, s, e))`: the start pose and goal depend only on the
 world's name, s and e, never on the policy or the run, so every policy meets the same
-`num_seeds × episodes` pairs (paper: 20 × 50). All episodes run in parallel, one env each,
-with the deterministic action tanh(mean), until each ends once (goal, collision or time-out;
-no auto-reset).
+`num_seeds × episodes` pairs (paper: 20 × 50). Every episode runs once with the deterministic
+action tanh(mean) until it ends (goal, collision or time-out; no auto-reset): all in parallel,
+one env each, or on a CPU through a queue of fewer envs (envs/rollout.py: the same episodes).
 
 Per evaluation seed: success, collision and time-out rates and mean return over its episodes;
 path length (m) and time (s = steps × dt) averaged over its *successful* episodes (NaN when it
@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.rollout import run_episodes
+from envs.rollout import default_slots, run_episodes
 from gtrl_common.errors import check
 
 EVAL_SEED_BASE = 1_000_003    # keeps evaluation keys away from training seeds 0, 1, 2, ...
@@ -44,9 +44,11 @@ def evaluation_keys(world: str, num_seeds: int, episodes: int) -> jax.Array:
 
 
 def rollout(env, nets, params, keys, max_steps: int):
-    """Run one deterministic episode per key (flat (N, 2) keys); returns per-episode arrays."""
+    """Run one deterministic episode per key (flat (N, 2) keys); returns per-episode arrays.
+    On a CPU a large set runs through a queue of envs (envs.rollout.default_slots)."""
     return run_episodes(env, keys, max_steps,
-                        lambda state, t: (nets.deterministic_action(params, state.obs), None))
+                        lambda state, t: (nets.deterministic_action(params, state.obs), None),
+                        slots=default_slots(keys.shape[0]))
 
 
 _RUNNERS: dict = {}

@@ -5,6 +5,10 @@ freshly updated critic; the temperature step uses the actor step's log-probs; th
 target critic moves by τ (every `target_every` updates; the paper preset uses 1). With
 `actor_delay` > 0 the first that many updates move the critic only (actor and α stay), the
 critic warm-up of a hot start from a pre-trained actor.
+
+The hot-start numbers (actor_delay, bc_weight, bc_decay) are fixed in SACHyper, or passed to
+`update` as a traced `HotStart`: then one compiled program serves every run that differs only in
+them (the study's GoT-SAC and GTRL); a zero bc_weight and actor_delay give the same steps.
 """
 from __future__ import annotations
 
@@ -53,6 +57,21 @@ class SACHyper:
 
 
 @struct.dataclass
+class HotStart:
+    """SACHyper's hot-start numbers as (traced) arrays: see `hot_start` and `update`."""
+    actor_delay: jax.Array    # int32
+    bc_weight: jax.Array      # float32
+    bc_decay: jax.Array       # float32
+
+
+def hot_start(h: SACHyper) -> HotStart:
+    """The hot-start numbers of `h` as arrays (arguments of a compiled program)."""
+    return HotStart(actor_delay=jnp.asarray(h.actor_delay, jnp.int32),
+                    bc_weight=jnp.asarray(h.bc_weight, jnp.float32),
+                    bc_decay=jnp.asarray(h.bc_decay, jnp.float32))
+
+
+@struct.dataclass
 class SACState:
     """Everything SAC learns or counts (no env, no replay)."""
     params: dict          # {"encoder", "actor", "critic"[, "critic_encoder"]}
@@ -72,13 +91,15 @@ def _subset(params, keys):
     return {k: params[k] for k in keys}
 
 
-def init_state(params: dict, h: SACHyper) -> SACState:
-    """Fresh optimiser states, target critic = online critic, α = init_alpha."""
+def init_state(params: dict, h: SACHyper, init_alpha=None) -> SACState:
+    """Fresh optimiser states, target critic = online critic, α = init_alpha (h's, or the
+    (traced) `init_alpha` given)."""
     missing = [k for k in losses.critic_keys(h.layout) + losses.actor_keys(h.layout)
                if k not in params]
     check(not missing, f"params lack {missing} for the {h.layout!r} critic layout")
     actor_tx, critic_tx, alpha_tx = _optimisers(h)
-    log_alpha = jnp.log(jnp.asarray(h.init_alpha, jnp.float32))
+    log_alpha = jnp.log(jnp.asarray(h.init_alpha if init_alpha is None else init_alpha,
+                                    jnp.float32))
     return SACState(
         params=params,
         target_params=jax.tree_util.tree_map(jnp.copy, _subset(params, losses.critic_keys(h.layout))),
@@ -90,8 +111,10 @@ def init_state(params: dict, h: SACHyper) -> SACState:
     )
 
 
-def update(state: SACState, batch, key, nets, h: SACHyper):
-    """One SAC gradient step on `batch`; returns (state, metrics dict of scalars)."""
+def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None = None):
+    """One SAC gradient step on `batch`; returns (state, metrics dict of scalars). `hot`: the
+    hot-start numbers as arrays, in place of h's (the behaviour term and the warm-up freeze are
+    then always in the program, with weight 0 / no frozen update where they are off)."""
     actor_tx, critic_tx, alpha_tx = _optimisers(h)
     ckeys, akeys = losses.critic_keys(h.layout), losses.actor_keys(h.layout)
     critic_key, actor_key = jax.random.split(key)
@@ -105,9 +128,11 @@ def update(state: SACState, batch, key, nets, h: SACHyper):
 
     reused = c_aux.get("latent") if h.two_passes else None   # the pre-update encoder's latent
     bc = None
-    if h.bc_weight > 0:
-        fade = 1.0 - (state.updates - h.actor_delay).astype(jnp.float32) / h.bc_decay
-        bc = h.bc_weight * jnp.clip(fade, 0.0, 1.0)
+    if hot is not None or h.bc_weight > 0:
+        w, delay, decay = ((hot.bc_weight, hot.actor_delay, hot.bc_decay) if hot is not None
+                           else (h.bc_weight, h.actor_delay, h.bc_decay))
+        fade = 1.0 - (state.updates - delay).astype(jnp.float32) / decay
+        bc = w * jnp.clip(fade, 0.0, 1.0)
     (a_loss, a_aux), a_grads = jax.value_and_grad(losses.actor_loss, has_aux=True)(
         _subset(params, akeys), params, alpha, batch.obs, actor_key, nets, h.layout, reused,
         bc, batch.action)
@@ -119,13 +144,13 @@ def update(state: SACState, batch, key, nets, h: SACHyper):
                                                                  h.target_entropy)
     t_update, alpha_opt = alpha_tx.update(t_grad, state.alpha_opt)
     log_alpha = optax.apply_updates(state.log_alpha, t_update)
-    if h.actor_delay:
+    if hot is not None or h.actor_delay:
         # Critic warm-up: for the first actor_delay updates the actor and α keep their values
         # (a pre-trained actor must not follow a critic that has not learned its values yet),
         # and so does the encoder the actor reads: in the shared layout the critic loss trains
         # it, and a moving encoder degrades the pre-trained actor even while its head is frozen
         # (bench/hot_start.py); the Q heads learn on the pre-trained features meanwhile.
-        keep = state.updates < h.actor_delay
+        keep = state.updates < (h.actor_delay if hot is None else hot.actor_delay)
         frozen = tuple(dict.fromkeys(akeys + (("encoder",) if h.layout == "shared" else ())))
         old = (_subset(state.params, frozen), state.actor_opt, state.log_alpha, state.alpha_opt)
         new = (_subset(params, frozen), actor_opt, log_alpha, alpha_opt)

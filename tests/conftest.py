@@ -11,11 +11,17 @@ so that `pytest -m "not slow"` is the quick inner loop; CI and `make test` run e
 import os
 import tempfile
 
-import pytest
+# XLA's backend optimisation level 0 for every program the tests compile, the CLI's included
+# (the subprocesses inherit it): compiles take about half as long, and the suite compiles far
+# more than it runs (the smoke preset's programs are compiled at level 0 anyway).
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                           " --xla_backend_optimization_level=0").strip()
 
-from train import loop
-from train import train_config as tc
-from train.run import train
+import pytest  # noqa: E402
+
+from train import loop  # noqa: E402
+from train import train_config as tc  # noqa: E402
+from train.run import train  # noqa: E402
 
 # One compilation cache for the session and its subprocesses (train.compile_cache): the same
 # program compiled in a subprocess (sharded run, SIGTERM, README blocks) loads from it.

@@ -245,3 +245,27 @@ def test_actor_delay_trains_only_the_critic_heads_in_the_shared_layout():
     s3, _ = step(s2, jax.random.PRNGKey(3))                 # updates 0, 1 frozen; 2 moves
     assert not np.allclose(s3.params["actor"]["wm"], state.params["actor"]["wm"])
     assert not np.allclose(s3.params["encoder"]["w"], state.params["encoder"]["w"])
+
+
+def test_hot_start_numbers_as_arguments_step_like_the_fixed_ones():
+    """sac.update with a traced HotStart (one program for GoT-SAC and GTRL) takes the steps of
+    the SACHyper that holds those numbers, hot start and plain alike."""
+    params = tiny_params(jax.random.PRNGKey(10))
+    batch = _batch(jax.random.PRNGKey(11))
+    plain = sac.SACHyper()
+    hot_h = sac.SACHyper(actor_delay=1, bc_weight=0.4, bc_decay=3)
+    step = jax.jit(lambda st, k, hot: sac.update(st, batch, k, TinyNets, plain, hot))
+    for h in (plain, hot_h):
+        fixed = jax.jit(lambda st, k, h=h: sac.update(st, batch, k, TinyNets, h))
+        a = b = sac.init_state(params, h)
+        for i in range(3):                    # a frozen update, then the fading behaviour term
+            k = jax.random.PRNGKey(20 + i)
+            a, _ = fixed(a, k)
+            b, _ = step(b, k, sac.hot_start(h))
+            jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7),
+                         a.params, b.params)
+    # the hot start did change the steps (else this test could not fail)
+    c = sac.init_state(params, plain)
+    c, _ = step(c, jax.random.PRNGKey(20), sac.hot_start(hot_h))
+    assert np.array_equal(c.params["actor"]["wm"], params["actor"]["wm"])
+    assert sac.init_state(params, plain, init_alpha=0.05).log_alpha == pytest.approx(np.log(0.05))

@@ -301,3 +301,25 @@ def test_gtrl_baseline_bad_flags_exit_2_with_one_line(argv, message, capsys):
     assert message in err and "Traceback" not in err
     if "invalid choice" not in message:
         assert len(err.splitlines()) == 1, err
+
+
+@pytest.mark.slow                        # compiles two planner rollouts (~20 s)
+def test_a_queue_of_few_envs_runs_the_same_planner_episodes_as_all_at_once():
+    # laser noise on: each episode's noise key and step index must follow it into its env
+    from envs.planner import rollout
+    from eval import protocol
+    from train.loop import fast_compile_options
+
+    env = make_env(planner_world(), image_width=16, image_height=12, max_steps=25,
+                   goal_min_distance=0.8, goal_max_distance=2.0)
+    small = DWAPlanner(env, PlannerConfig(laser_beams=60, memory_scans=2, v_samples=3,
+                                          omega_samples=5, goal_metric="euclidean"))
+    keys = protocol.evaluation_keys("planner_test", 2, 4).reshape(-1, 2)
+    run = jax.jit(lambda k, slots: rollout(env, small, k, 25, slots=slots), static_argnums=1,
+                  **fast_compile_options(True))
+    everyone, queued = (jax.tree_util.tree_map(np.asarray, run(keys, s)) for s in (None, 3))
+    assert len(set(everyone["steps"].tolist())) > 1
+    for k in ("outcome", "steps", "unfinished"):
+        np.testing.assert_array_equal(everyone[k], queued[k], err_msg=k)
+    for k in ("return", "path_length", "start_pose", "goal_xy"):
+        np.testing.assert_allclose(everyone[k], queued[k], rtol=1e-4, atol=1e-4, err_msg=k)

@@ -128,6 +128,16 @@ def test_no_retrace_after_first_chunk(smoke_run, tmp_path):
     # A longer run and a resumed run of the same program trace nothing new.
     train(tc.build(SMOKE, {"total_steps": 300}), tmp_path / "longer", preset="smoke")
     assert loop.TRACES["chunk"] == before
+    # nor does a hot start of the same shapes (GTRL beside GoT-SAC): its numbers are arguments
+    hot = tc.hot_start(SMOKE, {})
+    assert hot.actor_delay > 0 and hot.init_alpha != SMOKE.init_alpha
+    assert loop.get_program(hot).compiled is loop.get_program(SMOKE).compiled
+    train(hot, tmp_path / "hot", preset="smoke")
+    assert loop.TRACES["chunk"] == before
+    # ... and they reached the program: alpha starts at init_alpha and stays during actor_delay
+    first = _rows(tmp_path / "hot" / "metrics.csv")[0]
+    assert float(first["alpha"]) == pytest.approx(hot.init_alpha, rel=1e-6)
+    assert float(_rows(smoke_run["dir"] / "metrics.csv")[0]["alpha"]) != pytest.approx(hot.init_alpha)
 
 
 def test_resume_equals_uninterrupted(smoke_run, tmp_path):

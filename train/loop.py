@@ -10,7 +10,10 @@ A *chunk* is `lax.scan` over `chunk_steps / num_envs` iterations with the metric
 inside the program; the seed `vmap` sits inside the scan, so the two `lax.cond`s of an
 iteration (final frames, updates) really skip work. `seeds = 5` trains 5 independent agents (own
 keys, params, envs and buffers) in one program. Python only logs and checkpoints between chunks;
-`get_program` compiles each configuration once per process and `TRACES` counts traces.
+`get_program` compiles each configuration once per process and `TRACES` counts traces; the
+hot-start numbers (random_steps, init_alpha, actor_delay, bc_weight, bc_decay: `Program.schedule`)
+are arguments of the compiled programs, so a hot-started run (GTRL) and one from scratch
+(GoT-SAC) of the same shapes share them.
 
 Several devices: a Mesh ("seed", "env") shards the seed axis over as many devices as divide
 `seeds` and the env axis (envs and their replay streams) over the rest; an agent's params live
@@ -96,6 +99,13 @@ class Program:
                             actor_delay=c.actor_delay, two_passes=c.two_encoder_passes,
                             bc_weight=c.bc_weight, bc_decay=c.bc_decay)
 
+    def schedule(self) -> dict:
+        """The hot-start numbers of this config as arrays: arguments of the init and chunk
+        programs (program_key leaves them out), not constants compiled into them."""
+        c = self.cfg
+        return {"random_steps": np.int32(c.random_steps), "init_alpha": np.float32(c.init_alpha),
+                "hot": jax.tree_util.tree_map(np.asarray, sac.hot_start(self.hyper))}
+
     # ---- one agent ---------------------------------------------------------------------
     def _reset_one(self, key):
         """The fresh env states of one seed. `init` runs it as a program of its own: it does
@@ -104,7 +114,8 @@ class Program:
         k_env = jax.random.split(key, 3)[1]
         return jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
 
-    def _init_one(self, key, init_params=None, use_init=False, env_state=None) -> TrainState:
+    def _init_one(self, key, init_params=None, use_init=False, env_state=None,
+                  init_alpha=None) -> TrainState:
         c, m, e = self.cfg, self.cfg.model, self.cfg.env
         k_params, _, k_run = jax.random.split(key, 3)        # the middle key: _reset_one's
         params = self.nets.init(k_params)
@@ -116,20 +127,19 @@ class Program:
         replay = rb.init(c.buffer_size, c.num_envs, (e.image_height, e.image_width, e.channels),
                          m.goal_dim, m.action_dim, stack=e.frames)
         zeros = jnp.zeros((c.num_envs,), jnp.float32)
-        return TrainState(agent=sac.init_state(params, self.hyper), env_state=env_state,
+        return TrainState(agent=sac.init_state(params, self.hyper, init_alpha), env_state=env_state,
                           replay=replay,
                           stats=EpisodeStats(ret=zeros, length=jnp.zeros((c.num_envs,), jnp.int32),
                                              path=zeros),
                           key=k_run, env_steps=jnp.zeros((), jnp.int32))
 
-    def _act_and_step(self, ts: TrainState):
+    def _act_and_step(self, ts: TrainState, random_steps):
         """Policy (or random) actions, env step with auto-reset. Per seed."""
-        c = self.cfg
         key, k_act, k_rand, k_upd = jax.random.split(ts.key, 4)
         obs = ts.env_state.obs
         policy_action, _ = self.nets.sample_action(ts.agent.params, obs, k_act)
         random_action = jax.random.uniform(k_rand, policy_action.shape, minval=-1.0, maxval=1.0)
-        action = jnp.where(ts.env_steps < c.random_steps, random_action, policy_action)
+        action = jnp.where(ts.env_steps < random_steps, random_action, policy_action)
         env_state, tr, final = batched_autoreset_step(self.env, ts.env_state, action)
         return key, k_upd, action, env_state, tr, final
 
@@ -156,24 +166,27 @@ class Program:
         return ts.replace(env_state=env_state, replay=replay, stats=stats, key=key,
                           env_steps=ts.env_steps + c.num_envs), ep
 
-    def sac_updates(self, agent, replay, key, allowed):
-        """`updates_per_step` SAC steps; a seed whose replay is not ready keeps its agent."""
+    def sac_updates(self, agent, replay, key, allowed, hot=None):
+        """`updates_per_step` SAC steps; a seed whose replay is not ready keeps its agent.
+        `hot`: the schedule's sac.HotStart (default: this config's, as constants)."""
         c = self.cfg
+        hot = sac.hot_start(self.hyper) if hot is None else hot
 
         def one(agent, k):
             k_sample, k_sac = jax.random.split(k)
             batch = rb.sample(replay, k_sample, c.batch_size)
-            return sac.update(agent, batch, k_sac, self.nets, self.hyper)
+            return sac.update(agent, batch, k_sac, self.nets, self.hyper, hot)
 
         new, metrics = jax.lax.scan(one, agent, jax.random.split(key, c.updates_per_step))
         agent = jax.tree_util.tree_map(lambda n, o: jnp.where(allowed, n, o), new, agent)
         return agent, jax.tree_util.tree_map(jnp.mean, metrics)
 
-    def _iteration(self, ts: TrainState, _):
+    def _iteration(self, ts: TrainState, sched: dict):
         """One iteration of all seeds. The seed vmap sits inside, so the two lax.conds below
         are real branches (skipped work), not vmapped selects."""
         c = self.cfg
-        key, k_upd, action, env_state, tr, final = jax.vmap(self._act_and_step)(ts)
+        key, k_upd, action, env_state, tr, final = jax.vmap(
+            self._act_and_step, in_axes=(0, None))(ts, sched["random_steps"])
         truncated = (tr.truncation > 0) & (tr.done > 0)
         # The true final frame costs a second render; only time-outs need it.
         final_obs = jax.lax.cond(
@@ -193,14 +206,18 @@ class Program:
         # (the metrics' shapes are known: no eval_shape, which would trace the update twice)
         agent, upd = jax.lax.cond(
             jnp.any(ready),
-            lambda a: jax.vmap(self.sac_updates)(a, ts.replay, k_upd, ready),
+            lambda a: jax.vmap(self.sac_updates, in_axes=(0, 0, 0, 0, None))(
+                a, ts.replay, k_upd, ready, sched["hot"]),
             lambda a: (a, {k: jnp.zeros(ready.shape, jnp.float32) for k in sac.METRICS}),
             ts.agent)
         return ts.replace(agent=agent), {**ep, **upd, "updated": ready}
 
-    def chunk_program(self, ts):
+    def chunk_program(self, ts, sched: dict | None = None):
+        """One chunk of every seed; `sched`: `schedule()` (default: this config's, as constants)."""
         TRACES["chunk"] += 1      # Python side effect: runs only while tracing
-        ts, per = jax.lax.scan(self._iteration, ts, None, length=self.iterations)
+        sched = self.schedule() if sched is None else sched
+        ts, per = jax.lax.scan(lambda t, _: self._iteration(t, sched), ts, None,
+                               length=self.iterations)
         updated = per.pop("updated")                       # (iterations, seeds)
         metrics = {k: jnp.sum(per[k], axis=0) for k in ("episodes", "return_sum", "success",
                                                           "collision", "timeout", "length_sum",
@@ -230,7 +247,7 @@ class Program:
         if "init" not in self.compiled:
             # Explicit out_shardings commit the state to its devices, exactly as a restored
             # checkpoint is: the chunk then compiles once for both (no recompile on resume).
-            fn = jax.vmap(self._init_one, in_axes=(0, None, None, 0))
+            fn = jax.vmap(self._init_one, in_axes=(0, None, None, 0, None))
             shardings = jax.tree_util.tree_map(lambda a: a.sharding, self.abstract_state())
             self.compiled["reset"] = jax.jit(jax.vmap(self._reset_one),
                                              out_shardings=shardings.env_state, **self.jit_options)
@@ -243,7 +260,8 @@ class Program:
             init_params = {k: jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype),
                                                      shapes[k]) for k in ("encoder", "actor")}
         env_state = self.compiled["reset"](keys)
-        return self.compiled["init"](keys, init_params, np.bool_(use_init), env_state)
+        return self.compiled["init"](keys, init_params, np.bool_(use_init), env_state,
+                                     self.schedule()["init_alpha"])
 
     def abstract_state(self):
         """Shapes, dtypes and shardings of the state (for checkpoint restore)."""
@@ -260,9 +278,10 @@ class Program:
 
     @property
     def chunk_fn(self):
+        """state -> (state, metrics): the compiled chunk with this config's schedule."""
         if "chunk" not in self.compiled:
             self.compiled["chunk"] = jax.jit(self.chunk_program, donate_argnums=0, **self.jit_options)
-        return self.compiled["chunk"]
+        return lambda ts, fn=self.compiled["chunk"], sched=self.schedule(): fn(ts, sched)
 
     def run_chunk(self, ts: TrainState):
         """Advance every seed by one chunk; returns (state, metrics as numpy (seeds,) arrays)."""
@@ -293,11 +312,13 @@ _PROGRAMS: dict = {}
 
 
 def program_key(cfg) -> str:
-    """Configs that compile to the same program (fields that only steer Python are blanked)."""
+    """Configs that compile to the same program (fields that only steer Python, or reach the
+    programs as arguments, are blanked)."""
     import json
     d = cfg.to_dict()
-    for name in ("total_steps", "checkpoint_every", "keep_checkpoints", "progress", "seed"):
-        d.pop(name, None)      # seed only feeds init's keys, which are arguments
+    for name in ("total_steps", "checkpoint_every", "keep_checkpoints", "progress", "seed",
+                 "random_steps", "init_alpha", "actor_delay", "bc_weight", "bc_decay"):
+        d.pop(name, None)      # seed feeds init's keys, the rest Program.schedule: arguments
     return json.dumps(d, sort_keys=True, default=str)
 
 
