@@ -3,8 +3,7 @@ max_steps) vs a queue of fewer envs (envs/rollout.py), on one world's fixed eval
 
 For the DWA planner and a policy (a trained run's first agent with --run, else a freshly
 initialised network of the study scale's GoT), per schedule: compile seconds, run seconds,
-env steps computed (envs x loop iterations) and whether the per-episode outcomes and lengths
-agree. JAX's persistent compilation cache is off, so every compile is cold.
+the episodes' steps, success, and whether the per-episode outcomes and lengths agree. JAX's persistent compilation cache is off, so every compile is cold.
 
     python bench/eval_schedule.py --scale demo --world lab --out bench/eval_schedule_demo_cpu.json
 """

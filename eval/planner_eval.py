@@ -32,8 +32,7 @@ def evaluate_planner(env, planner, world: str, num_seeds: int = 20, episodes: in
     slots = keys.shape[0] if keep_paths > 0 else default_slots(keys.shape[0])
 
     def run(k):
-        out = rollout(env, planner, k, max_steps, record_poses=keep_paths > 0,
-                      slots=slots if slots < keys.shape[0] else None)
+        out = rollout(env, planner, k, max_steps, record_poses=keep_paths > 0, slots=slots)
         if keep_paths > 0:                       # poses episode-first, as every other array
             out["pose"] = jnp.swapaxes(out["pose"], 0, 1)
             del out["active"]

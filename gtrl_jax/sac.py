@@ -117,6 +117,10 @@ def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None 
     then always in the program, with weight 0 / no frozen update where they are off)."""
     actor_tx, critic_tx, alpha_tx = _optimisers(h)
     ckeys, akeys = losses.critic_keys(h.layout), losses.actor_keys(h.layout)
+    if hot is None:                 # fixed numbers: the terms that are off stay out of the program
+        with_bc, with_delay, hot = h.bc_weight > 0, h.actor_delay > 0, hot_start(h)
+    else:
+        with_bc = with_delay = True
     critic_key, actor_key = jax.random.split(key)
     alpha = jnp.exp(state.log_alpha)
 
@@ -128,11 +132,9 @@ def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None 
 
     reused = c_aux.get("latent") if h.two_passes else None   # the pre-update encoder's latent
     bc = None
-    if hot is not None or h.bc_weight > 0:
-        w, delay, decay = ((hot.bc_weight, hot.actor_delay, hot.bc_decay) if hot is not None
-                           else (h.bc_weight, h.actor_delay, h.bc_decay))
-        fade = 1.0 - (state.updates - delay).astype(jnp.float32) / decay
-        bc = w * jnp.clip(fade, 0.0, 1.0)
+    if with_bc:
+        fade = 1.0 - (state.updates - hot.actor_delay).astype(jnp.float32) / hot.bc_decay
+        bc = hot.bc_weight * jnp.clip(fade, 0.0, 1.0)
     (a_loss, a_aux), a_grads = jax.value_and_grad(losses.actor_loss, has_aux=True)(
         _subset(params, akeys), params, alpha, batch.obs, actor_key, nets, h.layout, reused,
         bc, batch.action)
@@ -144,13 +146,13 @@ def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None 
                                                                  h.target_entropy)
     t_update, alpha_opt = alpha_tx.update(t_grad, state.alpha_opt)
     log_alpha = optax.apply_updates(state.log_alpha, t_update)
-    if hot is not None or h.actor_delay:
+    if with_delay:
         # Critic warm-up: for the first actor_delay updates the actor and α keep their values
         # (a pre-trained actor must not follow a critic that has not learned its values yet),
         # and so does the encoder the actor reads: in the shared layout the critic loss trains
         # it, and a moving encoder degrades the pre-trained actor even while its head is frozen
         # (bench/hot_start.py); the Q heads learn on the pre-trained features meanwhile.
-        keep = state.updates < (h.actor_delay if hot is None else hot.actor_delay)
+        keep = state.updates < hot.actor_delay
         frozen = tuple(dict.fromkeys(akeys + (("encoder",) if h.layout == "shared" else ())))
         old = (_subset(state.params, frozen), state.actor_opt, state.log_alpha, state.alpha_opt)
         new = (_subset(params, frozen), actor_opt, log_alpha, alpha_opt)

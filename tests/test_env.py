@@ -254,15 +254,14 @@ def test_batched_autoreset_equals_the_per_env_step(extra):
     from envs.wrappers import autoreset_step, batched_autoreset_step
     env = make_env(env_world(), image_width=8, image_height=6, max_steps=6, **extra)
     n = 12
-    fast = {"compiler_options": {"xla_backend_optimization_level": 0}}   # half the compile
-    states = jax.jit(jax.vmap(env.reset), **fast)(jax.random.split(jax.random.key(3), n))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), n))
     actions = jax.random.uniform(jax.random.key(4), (16, n, 2), minval=-1.0, maxval=1.0)
 
     def roll(step):
         def body(s, a):
             new, tr, final = step(s, a)
             return new, (new, tr.done, final["pose"])
-        return jax.jit(lambda s: jax.lax.scan(body, s, actions), **fast)(states)
+        return jax.jit(lambda s: jax.lax.scan(body, s, actions))(states)
 
     per_env = roll(jax.vmap(functools.partial(autoreset_step, env)))
     batched = roll(functools.partial(batched_autoreset_step, env, chunk=2))
