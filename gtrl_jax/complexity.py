@@ -95,6 +95,16 @@ def measure(fn, *args) -> dict[str, float]:
     return {"macs": count_macs(fn, *args), **xla_cost(fn, *args)}
 
 
+def actor_size(cfg: ModelConfig, image_shape: tuple[int, int, int]) -> dict[str, int]:
+    """{"params", "macs"} of the actor (encoder + head, batch 1), from shapes and the jaxpr
+    alone: nothing is compiled (the ablation's table needs only these two numbers)."""
+    nets: Networks = make_networks(cfg, image_shape)
+    params = jax.eval_shape(nets.init, jax.random.PRNGKey(0))
+    obs = dummy_observation(cfg, nets.image_shape, batch=1)
+    return {"params": count_params(params["encoder"]) + count_params(params["actor"]),
+            "macs": count_macs(nets.policy, params, obs)}
+
+
 def model_complexity(cfg: ModelConfig, image_shape: tuple[int, int, int], seed: int = 0) -> dict:
     """Parameter counts and per-sample (batch 1) compute of encoder, actor and critic for
     images of (H, W, C·K) = image_shape."""

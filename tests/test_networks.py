@@ -162,6 +162,9 @@ def test_default_got_macs_by_hand():
     assert complexity.count_macs(nets.encode, params, obs) == encoder == 32_998_464
     head = d * 128 + 128 * 128 + 2 * 128 * 2
     assert complexity.count_macs(nets.policy, params, obs) == encoder + head
+    # the ablation's compile-free numbers: the same MACs, the hand-counted 470,884 parameters
+    assert complexity.actor_size(cfg.model, cfg.image_shape) == {"params": 470_884,
+                                                                "macs": encoder + head}
 
 
 def test_convnet_macs_and_xla_flop_convention():

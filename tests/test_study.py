@@ -122,7 +122,8 @@ def test_release_compiled_gives_the_memory_maps_back():
 
 def test_a_folder_from_before_a_new_scale_field_still_opens(tmp_path):
     """A study folder written before a StudyScale field existed holds the same study when the
-    new field is at its default; at another value it is another study."""
+    new field is at its default; at another value it is another study (parallel_methods
+    excepted: it schedules the runs, the numbers are the same)."""
     import dataclasses
     import pathlib
 
@@ -137,6 +138,8 @@ def test_a_folder_from_before_a_new_scale_field_still_opens(tmp_path):
     del saved["sizes"]["planner"]                         # as an older version wrote it
     (tmp_path / "s" / "study.json").write_text(json.dumps(saved))
     study.open()
+    # how many runs train at once is not what they are: the same study, resumable either way
+    Study(pathlib.Path(tmp_path / "s"), dataclasses.replace(demo, parallel_methods=3)).open()
     other = Study(pathlib.Path(tmp_path / "s"), dataclasses.replace(demo, planner={"memory_scans": 0}))
     with pytest.raises(GTRLError, match="holds another study"):
         other.open()

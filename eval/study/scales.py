@@ -3,8 +3,10 @@
 - smoke: every stage in minutes on a CPU, for the tests (tiny images and models, a few hundred
   env steps): it checks the machinery, not the science. Its generalisation stage evaluates in
   the training world itself, on the boxplot's set (another world compiles every policy again).
-- demo: the whole study on a 2-core CPU in about half an hour: the demo preset's 32x24 camera
+- demo: the whole study on a 2-core CPU in under half an hour: the demo preset's 32x24 camera
   and small models, 1-3 m goals in the lab, 3 seeds, 10 k env steps per agent.
+  Both CPU scales train two runs at a time (one's compile and Python overlap the other's
+  steps: 1.3x on two cores); the numbers are the same as one at a time.
 - paper: 160x120 RGB x 4 frames, the paper's models and hyper-parameters, 5 seeds x 100 k env
   steps per method, on a GPU (each stage split to fit the device's 10-minute calls).
 A result at one scale is reported as that scale's, never as another's.
@@ -29,8 +31,8 @@ class StudyScale:
     total_steps: int
     """Env steps per agent and method (paper: 100 k)."""
     parallel_methods: int = 1
-    """Methods trained at once, in threads of one process: on a GPU their compiles and GTRL's
-    pre-training overlap the others' training (each method's replay must fit beside the others')."""
+    """Methods (and ablation runs) trained at once, in threads of one process: their compiles
+    and pre-training overlap the others' training (each run's replay must fit beside the others')."""
     env: dict = dataclasses.field(default_factory=dict)
     """EnvConfig overrides on top of the preset's (near goals at demo scale, ...)."""
     train: dict = dataclasses.field(default_factory=dict)
@@ -83,7 +85,7 @@ NEAR_GOALS = dict(goal_min_distance=1.0, goal_max_distance=3.0)
 
 SCALES = {
     "smoke": StudyScale(
-        name="smoke", preset="smoke", seeds=2, total_steps=200,
+        name="smoke", preset="smoke", seeds=2, total_steps=200, parallel_methods=2,
         env=dict(image_width=16, image_height=12, max_steps=30, **NEAR_GOALS),
         demo_episodes=8, pretrain_epochs=3, eval_seeds=2, eval_episodes=4,
         attention_episodes=2, perturb_seeds=2, perturb_episodes=3,
@@ -96,7 +98,7 @@ SCALES = {
         planner=dict(goal_metric="euclidean", memory_scans=0, laser_beams=90, v_samples=3,
                      omega_samples=5)),
     "demo": StudyScale(
-        name="demo", preset="demo", seeds=3, total_steps=10_240,
+        name="demo", preset="demo", seeds=3, total_steps=10_240, parallel_methods=2,
         env=dict(image_width=32, image_height=24, max_steps=60, **NEAR_GOALS),
         demo_episodes=200, pretrain_epochs=40, eval_seeds=20, eval_episodes=50,
         perturb_seeds=20, perturb_episodes=20, ablation_heads=(2, 4, 8),

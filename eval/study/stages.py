@@ -42,15 +42,30 @@ def _summary_row(results: list[dict]) -> dict:
 
 # ---- 1. methods ---------------------------------------------------------------------------
 
+def _in_threads(fn, items: list, workers: int) -> list:
+    """[fn(item) for item in items], `workers` at a time in threads of this process: each run
+    is its own compiled program, so one's compile and steps overlap another's. The compiled
+    programs are let go after every `workers` runs (Study.trained does it after each run when
+    there is one worker)."""
+    if workers <= 1:
+        return [fn(item) for item in items]
+    from concurrent.futures import ThreadPoolExecutor
+    out = []
+    with ThreadPoolExecutor(workers) as pool:
+        for k in range(0, len(items), workers):
+            out += pool.map(fn, items[k:k + workers])
+            release_compiled()
+    return out
+
+
+def _workers(study: Study, runs: int) -> int:
+    return max(1, min(study.scale.parallel_methods, runs))
+
+
 def methods(study: Study) -> dict:
     """Learning curves of GoT-SAC, ViT-SAC, ConvNet-SAC and GTRL, the same env steps each."""
-    workers = max(1, min(study.scale.parallel_methods, len(METHODS)))
-    if workers == 1:
-        runs = {name: study.method_run(name) for name in METHODS}
-    else:                               # each run is its own compiled program: threads overlap them
-        from concurrent.futures import ThreadPoolExecutor
-        with ThreadPoolExecutor(workers) as pool:
-            runs = dict(zip(METHODS, pool.map(study.method_run, METHODS)))
+    runs = dict(zip(METHODS, _in_threads(study.method_run, list(METHODS),
+                                         _workers(study, len(METHODS)))))
     curves = {name: curve_lib.seed_curves(run) for name, run in runs.items()}
     table = {name: curve_lib.summary(c) for name, c in curves.items()}
     d = study.stage_dir("methods")
@@ -263,7 +278,7 @@ def complexity(study: Study) -> dict:
     out = {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
            "cpu": platform.processor() or platform.machine(), "models": {},
            "paper": PAPER["complexity"], "paper_machine": "GTX 1660 SUPER",
-           "methods_trained_at_once": max(1, min(study.scale.parallel_methods, len(METHODS)))}
+           "methods_trained_at_once": _workers(study, len(METHODS))}
     for name in ("got_sac", "vit_sac"):
         run = study.method_run(name)
         params, cfg = agents(run)[0]
@@ -301,29 +316,38 @@ def _median_ms(fn, calls: int) -> float:
 # ---- 6. ablation --------------------------------------------------------------------------
 
 def ablation(study: Study) -> dict:
-    """GTRL curves for every heads x blocks combination, one seed each (one after another:
-    different shapes compile to different programs)."""
+    """GTRL curves for every heads x blocks combination, one seed each (each shape its own
+    program: one after another, or `parallel_methods` at a time in threads)."""
     from gtrl_common import dataclass_flags
     from gtrl_jax import complexity as cx
 
     s = study.scale
-    curves, table = {}, {}
     gtrl = study.method_config("gtrl")
-    for blocks in s.ablation_blocks:
-        for heads in s.ablation_heads:
-            name = f"gtrl_h{heads}_b{blocks}"
-            cfg = study.method_config("gtrl", heads=heads, blocks=blocks)
-            cfg = dataclass_flags.replace(cfg, seeds=s.ablation_seeds, total_steps=s.ablation_steps)
-            if cfg == gtrl:            # the methods stage's GTRL run is this combination
-                run = study.method_run("gtrl")
-            else:
-                pre = "got" if cfg.model == gtrl.model else f"got_h{heads}_b{blocks}"
-                run = study.trained(f"ablation/{name}", cfg, study.pretrained(pre, "got", cfg.model))
-            curves[name] = curve_lib.seed_curves(run)
-            report = cx.model_complexity(cfg.model, cfg.image_shape)
-            table[name] = {**curve_lib.summary(curves[name]), "heads": heads, "blocks": blocks,
-                           "params_actor": report["params"]["actor"],
-                           "macs_actor": report["per_sample"]["actor"]["macs"]}
+    combos = [(heads, blocks) for blocks in s.ablation_blocks for heads in s.ablation_heads]
+
+    def config(heads, blocks):
+        cfg = study.method_config("gtrl", heads=heads, blocks=blocks)
+        return dataclass_flags.replace(cfg, seeds=s.ablation_seeds, total_steps=s.ablation_steps)
+
+    def train(combo):
+        heads, blocks = combo
+        cfg = config(heads, blocks)
+        pre = "got" if cfg.model == gtrl.model else f"got_h{heads}_b{blocks}"
+        return study.trained(f"ablation/gtrl_h{heads}_b{blocks}", cfg,
+                             study.pretrained(pre, "got", cfg.model))
+
+    # the methods stage's GTRL run is the combination with its sizes; the others train
+    runs = {c: study.method_run("gtrl") for c in combos if config(*c) == gtrl}
+    todo = [c for c in combos if c not in runs]
+    runs.update(zip(todo, _in_threads(train, todo, _workers(study, len(todo)))))
+    curves, table = {}, {}
+    for heads, blocks in combos:
+        name = f"gtrl_h{heads}_b{blocks}"
+        curves[name] = curve_lib.seed_curves(runs[heads, blocks])
+        cfg = config(heads, blocks)
+        size = cx.actor_size(cfg.model, cfg.image_shape)
+        table[name] = {**curve_lib.summary(curves[name]), "heads": heads, "blocks": blocks,
+                       "params_actor": size["params"], "macs_actor": size["macs"]}
     labels = {k: f"{v['heads']} heads x {v['blocks']} blocks" for k, v in table.items()}
     curve_lib.curves_figure(curves, labels, study.stage_dir("ablation") / "ablation_curves.png",
                             f"GTRL heads x blocks ablation, {s.ablation_seeds} seed(s) each, "
