@@ -174,3 +174,39 @@ def test_set_changes_the_scale_sizes_and_names_bad_settings(tmp_path, capsys):
             "overrides": {"total_steps": 20000}}
     text = " ".join(str(x) for blk in blocks({}, meta, sc) for x in blk[1:])
     assert "changed sizes" in text and "total_steps = 20000" in text
+
+
+def test_demonstrations_are_collected_once_when_threads_ask_together(tmp_path, monkeypatch):
+    """Ablation runs training in threads may each need the demonstrations first: one thread
+    collects them, the others wait and load the same folder."""
+    import threading
+    import time
+
+    from eval.study.core import Study
+    from eval.study.scales import scale
+    from train import demos as demos_io
+
+    calls = []
+
+    def collect(*args, **kwargs):
+        calls.append(threading.get_ident())
+        time.sleep(0.3)                               # both threads are inside at once without the lock
+        return "frames", "goal", "action", "start", {}
+
+    def save(folder, *args):
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "manifest.json").write_text("{}")
+
+    monkeypatch.setattr(demos_io, "collect", collect)
+    monkeypatch.setattr(demos_io, "save", save)
+    monkeypatch.setattr(demos_io, "load", lambda folder: str(folder))
+    monkeypatch.setattr("envs.expert.Expert", lambda env: None)
+    study = Study(tmp_path / "s", scale("smoke"))
+    study.open()
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(study.demos())) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and got == [str(tmp_path / "s" / "demos")] * 3

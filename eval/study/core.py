@@ -14,8 +14,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import threading
 
 from gtrl_common.errors import GTRLError
+
+_COLLECTING = threading.Lock()   # Study.demos: collected by one thread, loaded by all
 
 METHODS = ("got_sac", "vit_sac", "convnet_sac", "gtrl")
 LABELS = {"got_sac": "GoT-SAC", "vit_sac": "ViT-SAC", "convnet_sac": "ConvNet-SAC",
@@ -104,21 +107,23 @@ class Study:
 
     # ---- data and runs -------------------------------------------------------------------
     def demos(self):
-        """The expert demonstrations of the study's world (collected once)."""
+        """The expert demonstrations of the study's world (collected once, also when runs
+        training in threads ask for them at the same time)."""
         from envs import make_env
         from envs.expert import Expert
         from train import demos as demos_io
 
         folder = self.out / "demos"
-        if not (folder / "manifest.json").is_file():
-            cfg = self.base_config()
-            env = make_env(self.world, cfg.env)
-            frames, goal, action, start, stats = demos_io.collect(
-                env, Expert(env), self.world, self.scale.demo_episodes, seed=0,
-                batch=min(100, self.scale.demo_episodes))
-            demos_io.save(folder, frames, goal, action, start,
-                          {"world": self.world, "seed": 0, "count": self.scale.demo_episodes,
-                           "env": dataclasses.asdict(cfg.env), "collection": stats})
+        with _COLLECTING:
+            if not (folder / "manifest.json").is_file():
+                cfg = self.base_config()
+                env = make_env(self.world, cfg.env)
+                frames, goal, action, start, stats = demos_io.collect(
+                    env, Expert(env), self.world, self.scale.demo_episodes, seed=0,
+                    batch=min(100, self.scale.demo_episodes))
+                demos_io.save(folder, frames, goal, action, start,
+                              {"world": self.world, "seed": 0, "count": self.scale.demo_episodes,
+                               "env": dataclasses.asdict(cfg.env), "collection": stats})
         return demos_io.load(folder)
 
     def pretrained(self, name: str, kind: str, model_cfg) -> pathlib.Path:
