@@ -157,8 +157,9 @@ class Study:
             shutil.rmtree(run_dir)
         summary = run_lib.train(cfg, run_dir, resume=resume, init_path=None if resume else init_path,
                                 preset=self.scale.preset, deadline=self.deadline)
-        if self.scale.parallel_methods <= 1:   # (threads may still be using theirs)
-            release_compiled()
+        if threading.current_thread() is threading.main_thread():
+            release_compiled()          # (in a worker thread the others may still be using
+                                        # theirs: stages._in_threads lets go after each batch)
         if summary and "stopped_by" in summary:
             raise StageIncomplete(f"training {name} stopped at chunk {summary['chunk']} "
                                   f"({summary['stopped_by']})")

@@ -45,8 +45,8 @@ def _summary_row(results: list[dict]) -> dict:
 def _in_threads(fn, items: list, workers: int) -> list:
     """[fn(item) for item in items], `workers` at a time in threads of this process: each run
     is its own compiled program, so one's compile and steps overlap another's. The compiled
-    programs are let go after every `workers` runs (Study.trained does it after each run when
-    there is one worker)."""
+    programs are let go after every `workers` runs (in the main thread Study.trained does it
+    after each run)."""
     if workers <= 1:
         return [fn(item) for item in items]
     from concurrent.futures import ThreadPoolExecutor
@@ -324,27 +324,25 @@ def ablation(study: Study) -> dict:
     s = study.scale
     gtrl = study.method_config("gtrl")
     combos = [(heads, blocks) for blocks in s.ablation_blocks for heads in s.ablation_heads]
-
-    def config(heads, blocks):
-        cfg = study.method_config("gtrl", heads=heads, blocks=blocks)
-        return dataclass_flags.replace(cfg, seeds=s.ablation_seeds, total_steps=s.ablation_steps)
+    configs = {(h, b): dataclass_flags.replace(study.method_config("gtrl", heads=h, blocks=b),
+                                               seeds=s.ablation_seeds, total_steps=s.ablation_steps)
+               for h, b in combos}
 
     def train(combo):
-        heads, blocks = combo
-        cfg = config(heads, blocks)
+        (heads, blocks), cfg = combo, configs[combo]
         pre = "got" if cfg.model == gtrl.model else f"got_h{heads}_b{blocks}"
         return study.trained(f"ablation/gtrl_h{heads}_b{blocks}", cfg,
                              study.pretrained(pre, "got", cfg.model))
 
     # the methods stage's GTRL run is the combination with its sizes; the others train
-    runs = {c: study.method_run("gtrl") for c in combos if config(*c) == gtrl}
+    runs = {c: study.method_run("gtrl") for c in combos if configs[c] == gtrl}
     todo = [c for c in combos if c not in runs]
     runs.update(zip(todo, _in_threads(train, todo, _workers(study, len(todo)))))
     curves, table = {}, {}
     for heads, blocks in combos:
         name = f"gtrl_h{heads}_b{blocks}"
         curves[name] = curve_lib.seed_curves(runs[heads, blocks])
-        cfg = config(heads, blocks)
+        cfg = configs[heads, blocks]
         size = cx.actor_size(cfg.model, cfg.image_shape)
         table[name] = {**curve_lib.summary(curves[name]), "heads": heads, "blocks": blocks,
                        "params_actor": size["params"], "macs_actor": size["macs"]}
