@@ -7,7 +7,8 @@ Builds the default actor (random init: latency does not depend on the values), e
 loads it with `gtrl_jax.inference` and times `policy.act` on fresh random observations
 (16 of them in turn, so caches are as cold as on a robot). BLAS thread counts are pinned to
 --blas-threads (default 1) before numpy is imported (OMP/OpenBLAS/MKL; also through
-threadpoolctl when it is installed). The calls run in --rounds rounds a second apart:
+threadpoolctl when it is installed); --openblas-core sets OPENBLAS_CORETYPE the same way, and
+the JSON and the header name the kernel family OpenBLAS runs. The calls run in --rounds rounds a second apart:
 on a shared machine the neighbours' load moves whole rounds, so the table gives the median and
 p99 over all calls and the spread of the round medians. `--inputs stacker` feeds the policy
 as the robot does: each call's stack comes from `FrameStacker.push` of a new raw frame just
@@ -29,17 +30,22 @@ import os
 import sys
 
 
-def _blas_threads(argv) -> int:
-    """--blas-threads, read before numpy is imported (a bad value: 1 here, the error later)."""
+def _pre_numpy(argv) -> tuple[int, str | None]:
+    """--blas-threads and --openblas-core, read before numpy is imported (OpenBLAS reads
+    its environment when it loads; a bad thread count: 1 here, the error later)."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--blas-threads", default="1")
-    value = pre.parse_known_args(argv)[0].blas_threads
-    return int(value) if value.isdigit() and int(value) > 0 else 1
+    pre.add_argument("--openblas-core", default=None)
+    known = pre.parse_known_args(argv)[0]
+    value = known.blas_threads
+    return (int(value) if value.isdigit() and int(value) > 0 else 1), known.openblas_core
 
 
-BLAS_THREADS = _blas_threads(sys.argv[1:])
+BLAS_THREADS, OPENBLAS_CORE = _pre_numpy(sys.argv[1:])
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = str(BLAS_THREADS)
+if OPENBLAS_CORE:
+    os.environ["OPENBLAS_CORETYPE"] = OPENBLAS_CORE
 
 import collections  # noqa: E402
 import json  # noqa: E402
@@ -62,6 +68,25 @@ def _limit_blas(threads: int) -> dict:
     return {"via": "threadpoolctl", "_keep": limiter,
             "pools": [{k: p.get(k) for k in ("internal_api", "num_threads", "version")}
                       for p in threadpool_info() if p.get("user_api") == "blas"]}
+
+
+def _openblas_core() -> str:
+    """The kernel family the loaded OpenBLAS uses ("" if numpy's BLAS is not OpenBLAS): with
+    DYNAMIC_ARCH it picks one per CPU at load, and falls back to an older family on CPUs
+    newer than itself (OpenBLAS 0.3.31 runs AMD Zen 5 on its AVX2 Haswell kernels)."""
+    import ctypes
+    with open("/proc/self/maps") as f:
+        libs = sorted({line.split()[-1] for line in f if "openblas" in line.lower()
+                       and line.split()[-1].startswith("/")})
+    for path in libs:
+        lib = ctypes.CDLL(path)
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename",
+                     "openblas_get_corename64_", "openblas_get_corename"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn.restype = ctypes.c_char_p
+                return fn().decode()
+    return ""
 
 
 def _stats(ms) -> dict:
@@ -133,6 +158,9 @@ def main() -> None:
     ap.add_argument("--json", default="bench/inference_latency.json")
     ap.add_argument("--blas-threads", type=int, default=1,
                     help="numpy BLAS threads (set before numpy is imported)")
+    ap.add_argument("--openblas-core", default=None, metavar="NAME",
+                    help="OpenBLAS kernel family (sets OPENBLAS_CORETYPE before numpy is "
+                         "imported), e.g. SkylakeX for AVX-512 on CPUs OpenBLAS does not know yet")
     ap.add_argument("--peer", choices=["onnxruntime"], help="also time this runtime, interleaved")
     ap.add_argument("--peer-variant", default=None,
                     help="comma list of ONNX variants (plain, goal_row); default both "
@@ -236,6 +264,7 @@ def main() -> None:
         "cpu": platform.processor() or platform.machine(),
         "cores_visible": os.cpu_count(), "numpy": np.__version__,
         "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE", ""),
+        "openblas_core": _openblas_core(),
     }
     rows = [("numpy", base, None)]
     if args.peer:
@@ -255,6 +284,8 @@ def main() -> None:
                      max_abs_diff_vs_numpy=diffs[name])
             result["peers"][name] = s
             rows.append((name, s, s))
+    print(f"numpy {np.__version__}, OpenBLAS core {result['openblas_core'] or '(not OpenBLAS)'}"
+          + (f" (OPENBLAS_CORETYPE={OPENBLAS_CORE})" if OPENBLAS_CORE else ""))
     print(f"{'runtime':13} {'model':8} {'image':12} {'median ms':>10} {'p99 ms':>8} {'mean ms':>8} "
           f"{'round medians ms (min-max)':>27}" + (f" {'numpy/this: median':>19} {'p99':>6} "
                                                    f"{'paired':>6}" if args.peer else ""))
