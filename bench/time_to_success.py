@@ -6,11 +6,16 @@ demonstrations and the pre-training) count. After every --eval-every chunks the 
 policy of each agent (deterministic, as `gtrl eval`) plays the world's fixed evaluation set
 (--eval-seeds x --eval-episodes, the protocol of eval/protocol.py); the run stops at the first
 evaluation whose success, mean over agents, reaches --target, or at --max-minutes. Evaluation
-time is reported apart: `train_wall_s` excludes it, `wall_s` includes it.
+time is reported apart: `train_wall_s` excludes it, `wall_s` includes it. With --sweep
+(`gtrl train --sweep`: hyper-parameter combinations as agents of one program; --seeds a
+multiple of the combinations) the success is averaged per combination, the run stops when the
+first combination reaches --target, and `reached_by` names it.
 
     python bench/time_to_success.py --preset fast --out bench/time_to_success.json
     python bench/time_to_success.py --preset fast --gtrl --out /tmp/tts_gtrl.json   # GTRL-fast
     python bench/time_to_success.py --preset smoke --target 0.5 --max-minutes 1     # CPU check
+    python bench/time_to_success.py --preset fast --seeds 4 --sweep actor_lr=1e-3,3e-4 \
+        critic_lr=1e-3,3e-4                     # four learning-rate settings in one program
 """
 from __future__ import annotations
 
@@ -59,12 +64,15 @@ def run(args) -> dict:
     from eval import protocol
     from train import loop
     from train import policies
+    from train import run_log
     from train import train_config as tc
     from profile_train import parse_overrides
 
     t_start = _now()
     o = parse_overrides(args.set)
     train_kw = {"seeds": args.seeds, "progress": False, **o["train"]}
+    if args.sweep:
+        train_kw["sweep"] = tuple(args.sweep)
     if args.world:
         train_kw["world"] = args.world
     cfg = tc.build(tc.preset(args.preset), train_kw, o["env"], o["model"])
@@ -110,13 +118,20 @@ def run(args) -> dict:
                "wall_s": _now() - t_start, "train_wall_s": _now() - t_start - eval_s,
                "eval_success": float(np.mean(success)), "eval_success_per_agent": success,
                "train_success": train_success}
+        groups = {label: float(np.mean([success[a] for a in agents]))
+                  for label, agents in run_log.sweep_groups(cfg)}
+        if cfg.sweep:
+            row["eval_success_per_combination"] = groups
+        best = max(groups, key=groups.get)
         report["rows"].append(row)
         print(f"chunk {chunk}: {row['env_steps_per_agent']} env steps/agent, "
               f"{row['train_wall_s']:.1f} s training ({row['wall_s']:.1f} s with evaluations), "
-              f"eval success {row['eval_success']:.3f}", flush=True)
+              f"eval success {row['eval_success']:.3f}"
+              + (f" (best: {best} {groups[best]:.3f})" if cfg.sweep else ""), flush=True)
         _write(args.out, report)
-        if row["eval_success"] >= args.target:
+        if groups[best] >= args.target:
             report["reached"] = True
+            report["reached_by"] = best
             break
         if _now() > deadline:
             report["stopped"] = f"--max-minutes {args.max_minutes}"
@@ -152,6 +167,8 @@ def main(argv=None) -> int:
                         "train from them with the --init hot start")
     p.add_argument("--episodes", type=int, default=200, help="demonstrations with --gtrl")
     p.add_argument("--pretrain-epochs", type=int, default=40)
+    p.add_argument("--sweep", nargs="*", default=[], metavar="NAME=V1,V2,...",
+                   help="hyper-parameter combinations as agents (gtrl train --sweep)")
     p.add_argument("--set", nargs="*", default=[], metavar="[env.|model.]FIELD=VALUE",
                    help="config overrides, e.g. num_envs=128 model.dtype=bfloat16")
     p.add_argument("--out", default="bench/time_to_success.json")
@@ -160,7 +177,9 @@ def main(argv=None) -> int:
     last = r["rows"][-1] if r["rows"] else {}
     print(f"\n{r['device']}: preset {args.preset}{' (GTRL)' if args.gtrl else ''}, target "
           f"{args.target}: {'reached' if r['reached'] else 'NOT reached'} at "
-          f"{last.get('env_steps_per_agent')} env steps/agent, {last.get('train_wall_s', 0):.1f} s "
+          f"{last.get('env_steps_per_agent')} env steps/agent"
+          + (f" by {r['reached_by']}" if r.get("reached_by") and args.sweep else "")
+          + f", {last.get('train_wall_s', 0):.1f} s "
           f"training ({last.get('wall_s', 0):.1f} s with evaluations); first chunk "
           f"(compile) {r.get('first_chunk_s', 0):.1f} s")
     return 0

@@ -9,6 +9,9 @@ critic warm-up of a hot start from a pre-trained actor.
 The hot-start numbers (actor_delay, bc_weight, bc_decay) are fixed in SACHyper, or passed to
 `update` as a traced `HotStart`: then one compiled program serves every run that differs only in
 them (the study's GoT-SAC and GTRL); a zero bc_weight and actor_delay give the same steps.
+Likewise the learning rates, γ and τ can come as traced `Rates` (a hyper-parameter sweep vmaps
+them over agents, as rejax does): Adam then runs at learning rate 1 and its step is scaled by
+the traced rate, the same float32 operations as optax.adam(rate) (equal to rounding).
 """
 from __future__ import annotations
 
@@ -64,6 +67,22 @@ class HotStart:
     bc_decay: jax.Array       # float32
 
 
+@struct.dataclass
+class Rates:
+    """SACHyper's learning rates, γ and τ as (traced) float32 arrays: see `rates` and `update`."""
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    alpha_lr: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+
+
+def rates(h: SACHyper, **values) -> Rates:
+    """h's rates (with `values` in place of some) as float32 arrays."""
+    return Rates(**{f.name: jnp.asarray(values.get(f.name, getattr(h, f.name)), jnp.float32)
+                    for f in dataclasses.fields(Rates)})
+
+
 def hot_start(h: SACHyper) -> HotStart:
     """The hot-start numbers of `h` as arrays (arguments of a compiled program)."""
     return HotStart(actor_delay=jnp.asarray(h.actor_delay, jnp.int32),
@@ -83,8 +102,17 @@ class SACState:
     updates: jax.Array    # int32 gradient steps done
 
 
-def _optimisers(h: SACHyper):
+def _optimisers(h: SACHyper, unit: bool = False):
+    """Adam of the actor, critic and temperature; at learning rate 1 if `unit` (the caller
+    scales the steps by traced rates). The states do not depend on the rate."""
+    if unit:
+        return optax.adam(1.0), optax.adam(1.0), optax.adam(1.0)
     return optax.adam(h.actor_lr), optax.adam(h.critic_lr), optax.adam(h.alpha_lr)
+
+
+def _scaled(updates, rate):
+    """Adam(1)'s step times a traced learning rate: (−u)·lr, the bits of Adam(lr)'s u·(−lr)."""
+    return updates if rate is None else jax.tree_util.tree_map(lambda u: u * rate, updates)
 
 
 def _subset(params, keys):
@@ -111,11 +139,15 @@ def init_state(params: dict, h: SACHyper, init_alpha=None) -> SACState:
     )
 
 
-def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None = None):
+def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None = None,
+           rates: Rates | None = None):
     """One SAC gradient step on `batch`; returns (state, metrics dict of scalars). `hot`: the
     hot-start numbers as arrays, in place of h's (the behaviour term and the warm-up freeze are
-    then always in the program, with weight 0 / no frozen update where they are off)."""
-    actor_tx, critic_tx, alpha_tx = _optimisers(h)
+    then always in the program, with weight 0 / no frozen update where they are off).
+    `rates`: the learning rates, γ and τ as arrays, in place of h's."""
+    actor_tx, critic_tx, alpha_tx = _optimisers(h, unit=rates is not None)
+    lr = (None, None, None) if rates is None else (rates.actor_lr, rates.critic_lr, rates.alpha_lr)
+    gamma, tau = (h.gamma, h.tau) if rates is None else (rates.gamma, rates.tau)
     ckeys, akeys = losses.critic_keys(h.layout), losses.actor_keys(h.layout)
     if hot is None:                 # fixed numbers: the terms that are off stay out of the program
         with_bc, with_delay, hot = h.bc_weight > 0, h.actor_delay > 0, hot_start(h)
@@ -126,8 +158,9 @@ def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None 
 
     (c_loss, c_aux), c_grads = jax.value_and_grad(losses.critic_loss, has_aux=True)(
         _subset(state.params, ckeys), state.params, state.target_params, alpha, batch,
-        critic_key, nets, h.gamma, h.layout, h.two_passes)
+        critic_key, nets, gamma, h.layout, h.two_passes)
     c_updates, critic_opt = critic_tx.update(c_grads, state.critic_opt)
+    c_updates = _scaled(c_updates, lr[1])
     params = {**state.params, **optax.apply_updates(_subset(state.params, ckeys), c_updates)}
 
     reused = c_aux.get("latent") if h.two_passes else None   # the pre-update encoder's latent
@@ -139,12 +172,14 @@ def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None 
         _subset(params, akeys), params, alpha, batch.obs, actor_key, nets, h.layout, reused,
         bc, batch.action)
     a_updates, actor_opt = actor_tx.update(a_grads, state.actor_opt)
+    a_updates = _scaled(a_updates, lr[0])
     params = {**params, **optax.apply_updates(_subset(params, akeys), a_updates)}
 
     logp = a_aux["logp"]
     t_loss, t_grad = jax.value_and_grad(losses.temperature_loss)(state.log_alpha, logp,
                                                                  h.target_entropy)
     t_update, alpha_opt = alpha_tx.update(t_grad, state.alpha_opt)
+    t_update = _scaled(t_update, lr[2])
     log_alpha = optax.apply_updates(state.log_alpha, t_update)
     if with_delay:
         # Critic warm-up: for the first actor_delay updates the actor and α keep their values
@@ -161,7 +196,7 @@ def update(state: SACState, batch, key, nets, h: SACHyper, hot: HotStart | None 
         params = {**params, **kept}
 
     updates = state.updates + 1
-    moved = losses.polyak(state.target_params, _subset(params, ckeys), h.tau)
+    moved = losses.polyak(state.target_params, _subset(params, ckeys), tau)
     do_move = (updates % h.target_every) == 0
     target_params = jax.tree_util.tree_map(lambda m, t: jnp.where(do_move, m, t), moved,
                                            state.target_params)

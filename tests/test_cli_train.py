@@ -39,6 +39,8 @@ def test_unknown_flag_is_an_argparse_error(tmp_path):
     (["--model.critic-layout", "both"], "invalid choice"),
     (["--init", "/no/such/file.npz"], "does not exist"),
     (["--stop-after", "0"], "--stop-after must be >= 1"),
+    (["--sweep", "actor_lr=1e-3,3e-4,1e-4", "--seeds", "2"], "seeds (2) must be a multiple"),
+    (["--sweep", "lr=1e-3"], "NAME one of ['actor_lr'"),
 ])
 def test_bad_overrides_give_clear_errors(flags, message, tmp_path, capsys):
     try:

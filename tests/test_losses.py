@@ -269,3 +269,44 @@ def test_hot_start_numbers_as_arguments_step_like_the_fixed_ones():
     c, _ = step(c, jax.random.PRNGKey(20), sac.hot_start(hot_h))
     assert np.array_equal(c.params["actor"]["wm"], params["actor"]["wm"])
     assert sac.init_state(params, plain, init_alpha=0.05).log_alpha == pytest.approx(np.log(0.05))
+
+
+def test_rates_as_arguments_step_like_the_fixed_ones_and_scale_the_step():
+    """sac.update with traced Rates (a sweep's per-agent numbers) takes the steps of the
+    SACHyper that holds them; Adam's step is linear in its learning rate, so twice the rate
+    moves each parameter twice as far from the same state, and γ/τ reach the update."""
+    params = tiny_params(jax.random.PRNGKey(30))
+    batch = _batch(jax.random.PRNGKey(31))
+    plain = sac.SACHyper()
+    step = jax.jit(lambda st, k, r: sac.update(st, batch, k, TinyNets, plain, rates=r))
+    for h in (plain, sac.SACHyper(actor_lr=3e-4, critic_lr=2e-3, alpha_lr=1e-3, gamma=0.9,
+                                  tau=0.05)):
+        fixed = jax.jit(lambda st, k, h=h: sac.update(st, batch, k, TinyNets, h))
+        a = b = sac.init_state(params, h)
+        for i in range(3):
+            k = jax.random.PRNGKey(40 + i)
+            a, ma = fixed(a, k)
+            b, mb = step(b, k, sac.rates(h))
+            jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7),
+                         (a.params, a.target_params, a.log_alpha), (b.params, b.target_params,
+                                                                    b.log_alpha))
+            np.testing.assert_allclose(ma["critic_loss"], mb["critic_loss"], rtol=1e-6)
+    s0 = sac.init_state(params, plain)
+    key = jax.random.PRNGKey(50)
+    one, _ = step(s0, key, sac.rates(plain))
+    two, _ = step(s0, key, sac.rates(plain, actor_lr=2e-3, critic_lr=2e-3, alpha_lr=2e-4))
+    for part in ("actor", "critic", "encoder"):
+        # (to the float32 rounding of a parameter of size ~2: 2.4e-7)
+        jax.tree.map(lambda p, x, y: np.testing.assert_allclose(y - p, 2 * (x - p), rtol=1e-4,
+                                                                atol=5e-7),
+                     params[part], one.params[part], two.params[part])
+    np.testing.assert_allclose(two.log_alpha - s0.log_alpha, 2 * (one.log_alpha - s0.log_alpha),
+                               rtol=1e-4)
+    # τ moves the target: with τ = 1 the target critic is the updated online critic
+    full, _ = step(s0, key, sac.rates(plain, tau=1.0))
+    jax.tree.map(lambda t, o: np.testing.assert_allclose(t, o, rtol=1e-6),
+                 full.target_params["critic"], full.params["critic"])
+    # and γ the critic loss (the TD target's bootstrap term)
+    _, m9 = step(s0, key, sac.rates(plain, gamma=0.5))
+    _, m1 = step(s0, key, sac.rates(plain))
+    assert float(m9["critic_loss"]) != pytest.approx(float(m1["critic_loss"]), rel=1e-3)

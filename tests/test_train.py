@@ -6,6 +6,7 @@ so the suite compiles the smoke chunk once in this process (plus once in the sha
 subprocess).
 """
 import csv
+import dataclasses
 import json
 import os
 import pathlib
@@ -120,6 +121,55 @@ def test_seeds_differ_and_are_independent(smoke_run, tmp_path):
     for a, b in zip(s1, t0):
         for k in ("episodes", "return", "critic_loss", "actor_loss", "alpha", "q"):
             assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-4, abs=1e-4), k
+
+
+def test_a_sweep_runs_each_combination_as_the_run_of_its_values(smoke_run, tmp_path):
+    """--sweep: agent i runs combination i mod n in one program, as a run with those values
+    would: agent 0 (the preset's learning rate) = the session run's agent 0, agent 1 (a
+    slower actor) = agent 0 of a one-combination sweep with seed 1; one compiled program
+    serves both sweeps (their values are arguments)."""
+    from gtrl_jax import sac
+    assert tc.SWEEPABLE == tuple(f.name for f in dataclasses.fields(sac.Rates))
+    lr = SMOKE.actor_lr
+    sweep = tc.build(SMOKE, {"sweep": (f"actor_lr={lr:g},{lr / 4:g}",)})
+    assert [a["actor_lr"] for a in sweep.agent_rates()] == [lr, lr / 4]
+    summary = train(sweep, tmp_path / "sweep", preset="smoke")
+    before = loop.TRACES["chunk"]
+    train(tc.build(SMOKE, {"seed": 1, "sweep": (f"actor_lr={lr / 4:g}",)}), tmp_path / "one",
+          preset="smoke")
+    assert loop.TRACES["chunk"] == before                  # the same compiled chunk
+    rows = _rows(tmp_path / "sweep" / "metrics_per_seed.csv")
+    plain = _rows(smoke_run["dir"] / "metrics_per_seed.csv")
+    one = _rows(tmp_path / "one" / "metrics_per_seed.csv")
+    keys = ("episodes", "return", "critic_loss", "actor_loss", "alpha", "q")
+    pairs = ((rows, "0", plain, "0"), (rows, "1", one, "0"))
+    for a_rows, a, b_rows, b in pairs:
+        for x, y in zip([r for r in a_rows if r["seed"] == a], [r for r in b_rows if r["seed"] == b]):
+            for k in keys:
+                assert float(x[k]) == pytest.approx(float(y[k]), rel=1e-4, abs=1e-4), (a, k)
+    # the slower actor did take other steps (else this test could not fail)
+    a1 = [float(r["actor_loss"]) for r in rows if r["seed"] == "1"]
+    p1 = [float(r["actor_loss"]) for r in plain if r["seed"] == "1"]
+    assert a1 != pytest.approx(p1, rel=1e-4)
+    assert _rows(tmp_path / "sweep" / "sweep.csv") == [
+        {"agent": "0", "combination": "0", "actor_lr": str(lr)},
+        {"agent": "1", "combination": "1", "actor_lr": str(lr / 4)}]
+    assert [g["label"] for g in summary["per_combination"]] == [f"actor_lr={lr:g}",
+                                                                f"actor_lr={lr / 4:g}"]
+    assert (tmp_path / "sweep" / "learning_curve.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("sweep, seeds, message", [
+    (("actor_lr=1e-3,3e-4",), 3, "must be a multiple"),
+    (("lr=1e-3",), 2, "NAME one of"),
+    (("gamma=0.9,1.5",), 2, "gamma must be in"),
+    (("tau=0.01,x",), 2, "numbers separated by commas"),
+    (("tau=0.01", "tau=0.02"), 1, "swept twice"),
+    (("tau=0.01,0.01",), 2, "repeated"),
+])
+def test_bad_sweeps_are_refused_with_what_to_do(sweep, seeds, message):
+    with pytest.raises(GTRLError, match=message):
+        tc.build(SMOKE, {"sweep": sweep, "seeds": seeds})
 
 
 def test_no_retrace_after_first_chunk(smoke_run, tmp_path):

@@ -101,10 +101,16 @@ class Program:
 
     def schedule(self) -> dict:
         """The hot-start numbers of this config as arrays: arguments of the init and chunk
-        programs (program_key leaves them out), not constants compiled into them."""
+        programs (program_key leaves them out), not constants compiled into them; with a
+        sweep also every agent's learning rates, γ and τ (`rates`, sac.Rates of (seeds,))."""
         c = self.cfg
-        return {"random_steps": np.int32(c.random_steps), "init_alpha": np.float32(c.init_alpha),
-                "hot": jax.tree_util.tree_map(np.asarray, sac.hot_start(self.hyper))}
+        sched = {"random_steps": np.int32(c.random_steps), "init_alpha": np.float32(c.init_alpha),
+                 "hot": jax.tree_util.tree_map(np.asarray, sac.hot_start(self.hyper))}
+        if c.sweep:   # per-agent rates (seeds,): vmapped like the agents
+            per_agent = c.agent_rates()
+            sched["rates"] = sac.Rates(**{k: np.asarray([a[k] for a in per_agent], np.float32)
+                                          for k in per_agent[0]})
+        return sched
 
     # ---- one agent ---------------------------------------------------------------------
     def _reset_one(self, key):
@@ -166,16 +172,17 @@ class Program:
         return ts.replace(env_state=env_state, replay=replay, stats=stats, key=key,
                           env_steps=ts.env_steps + c.num_envs), ep
 
-    def sac_updates(self, agent, replay, key, allowed, hot=None):
+    def sac_updates(self, agent, replay, key, allowed, hot=None, rates=None):
         """`updates_per_step` SAC steps; a seed whose replay is not ready keeps its agent.
-        `hot`: the schedule's sac.HotStart (default: this config's, as constants)."""
+        `hot`: the schedule's sac.HotStart (default: this config's, as constants); `rates`:
+        this agent's sac.Rates (a sweep's), None for the config's as constants."""
         c = self.cfg
         hot = sac.hot_start(self.hyper) if hot is None else hot
 
         def one(agent, k):
             k_sample, k_sac = jax.random.split(k)
             batch = rb.sample(replay, k_sample, c.batch_size)
-            return sac.update(agent, batch, k_sac, self.nets, self.hyper, hot)
+            return sac.update(agent, batch, k_sac, self.nets, self.hyper, hot, rates)
 
         new, metrics = jax.lax.scan(one, agent, jax.random.split(key, c.updates_per_step))
         agent = jax.tree_util.tree_map(lambda n, o: jnp.where(allowed, n, o), new, agent)
@@ -204,10 +211,11 @@ class Program:
         if c.updates_per_step == 0:
             return ts, {**ep, "updated": ready}
         # (the metrics' shapes are known: no eval_shape, which would trace the update twice)
+        rates = sched.get("rates")
         agent, upd = jax.lax.cond(
             jnp.any(ready),
-            lambda a: jax.vmap(self.sac_updates, in_axes=(0, 0, 0, 0, None))(
-                a, ts.replay, k_upd, ready, sched["hot"]),
+            lambda a: jax.vmap(self.sac_updates, in_axes=(0, 0, 0, 0, None, 0))(
+                a, ts.replay, k_upd, ready, sched["hot"], rates),
             lambda a: (a, {k: jnp.zeros(ready.shape, jnp.float32) for k in sac.METRICS}),
             ts.agent)
         return ts.replace(agent=agent), {**ep, **upd, "updated": ready}
@@ -325,6 +333,11 @@ def program_key(cfg) -> str:
     for name in ("total_steps", "checkpoint_every", "keep_checkpoints", "progress", "seed",
                  "random_steps", "init_alpha", "actor_delay", "bc_weight", "bc_decay"):
         d.pop(name, None)      # seed feeds init's keys, the rest Program.schedule: arguments
+    if d.get("sweep"):   # with a sweep every agent's rates are arguments (sac.Rates)
+        from train.train_config import SWEEPABLE
+        for name in SWEEPABLE:
+            d.pop(name, None)
+    d["sweep"] = bool(d.get("sweep"))
     return json.dumps(d, sort_keys=True, default=str)
 
 

@@ -5,7 +5,9 @@ Files in RUN/:
   mean return, success / collision / time-out rates, losses, α, mean Q, steps/s.
 - metrics_per_seed.csv: the same per (chunk, seed), long format.
 - tb/: TensorBoard events (tensorboardX): seed means plus per-seed returns.
-- learning_curve.png: mean episode return and success rate vs env steps, mean ± std over seeds.
+- learning_curve.png: mean episode return and success rate vs env steps, mean ± std over seeds
+  (over each combination's agents, one line each, for a hyper-parameter sweep).
+- sweep.csv (a sweep only): which agent runs which combination of the swept values.
 A chunk whose losses are NaN/inf raises `TrainingDiverged` before anything of it is saved, so
 the last checkpoint stays the last good one.
 """
@@ -70,6 +72,41 @@ def per_seed_rows(chunk: int, metrics: dict) -> list[dict]:
     return rows
 
 
+def sweep_groups(cfg) -> list[tuple[str, list[int]]]:
+    """(label, agent indices) per combination of cfg's sweep; one group of every agent
+    without a sweep."""
+    settings = cfg.sweep_settings
+    if settings == [{}]:
+        return [(f"mean of {cfg.seeds} seed(s)", list(range(cfg.seeds)))]
+    return [(" ".join(f"{k}={v:g}" for k, v in setting.items()),
+             list(range(i, cfg.seeds, len(settings)))) for i, setting in enumerate(settings)]
+
+
+def write_sweep_table(cfg, path) -> None:
+    """sweep.csv: agent, combination and every swept value per agent (atomically)."""
+    settings = cfg.sweep_settings
+    names = list(settings[0])
+    tmp = pathlib.Path(str(path) + ".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["agent", "combination", *names])
+        for agent in range(cfg.seeds):
+            combo = agent % len(settings)
+            w.writerow([agent, combo, *(settings[combo][n] for n in names)])
+    tmp.replace(path)
+
+
+def by_group(rows: list[dict], groups) -> list[dict]:
+    """Per group: label, agents, and the mean over its agents of the rows' return and rates."""
+    out = []
+    for label, agents in groups:
+        mine = [r for r in rows if r["seed"] in agents]
+        out.append({"label": label, "agents": len(mine),
+                    **{k: _nanmean([r[k] for r in mine])
+                       for k in ("return", "success_rate", "collision_rate", "timeout_rate")}})
+    return out
+
+
 def _nanmean(x):
     x = np.asarray(x, np.float64)
     return float(np.nanmean(x)) if np.isfinite(x).any() else math.nan
@@ -119,8 +156,10 @@ class RunLogger:
 
     def __init__(self, run_dir, total_steps: int, num_seeds: int, start_chunk: int = 0,
                  start_steps: int = 0, progress: bool = True, tensorboard: bool = True,
-                 enabled: bool = True, diverged_hint: str = ""):
+                 enabled: bool = True, diverged_hint: str = "", groups=None):
         self.dir = pathlib.Path(run_dir)
+        self.groups = groups           # sweep_groups: the learning curve's lines
+        self.last_rows: list[dict] = []
         self.diverged_hint = diverged_hint
         self.enabled = enabled
         self.csv = self.dir / "metrics.csv"
@@ -147,6 +186,7 @@ class RunLogger:
         """Check, write and display one chunk; `metrics` maps names to (seeds,) arrays."""
         check_finite(chunk, metrics, self.diverged_hint)
         rows = per_seed_rows(chunk, metrics)
+        self.last_rows = rows
         if not self.enabled:
             return summary_row(rows, 0.0, 0.0, 0.0)
         agg = self.num_seeds / max(seconds, 1e-9)
@@ -182,11 +222,12 @@ class RunLogger:
         if self._tb is not None:
             self._tb.close()
         if self.enabled and self.seed_csv.exists():
-            plot_learning_curve(self.seed_csv, self.dir / "learning_curve.png")
+            plot_learning_curve(self.seed_csv, self.dir / "learning_curve.png", self.groups)
 
 
-def plot_learning_curve(seed_csv, png_path) -> None:
-    """Episode return and success rate vs env steps: mean over seeds ± one std."""
+def plot_learning_curve(seed_csv, png_path, groups=None) -> None:
+    """Episode return and success rate vs env steps: mean over seeds ± one std; `groups`
+    ([(label, seed indices)], sweep_groups): one line and band per group."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -197,15 +238,19 @@ def plot_learning_curve(seed_csv, png_path) -> None:
     steps = sorted({r["env_steps"] for r in rows})
     seeds = sorted({int(r["seed"]) for r in rows})
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    groups = groups or [(f"mean of {len(seeds)} seed(s)", seeds)]
     for ax, key, label in ((axes[0], "return", "episode return"),
                            (axes[1], "success_rate", "success rate")):
         grid = np.full((len(seeds), len(steps)), np.nan)
         for r in rows:
             grid[seeds.index(int(r["seed"])), steps.index(r["env_steps"])] = r[key]
-        with np.errstate(invalid="ignore"), _quiet():
-            mean, std = np.nanmean(grid, 0), np.nanstd(grid, 0)
-        ax.plot(steps, mean, color="C0", label=f"mean of {len(seeds)} seed(s)")
-        ax.fill_between(steps, mean - std, mean + std, color="C0", alpha=0.25, label="± std")
+        for g, (name, members) in enumerate(groups):
+            sub = grid[[seeds.index(m) for m in members if m in seeds]]
+            with np.errstate(invalid="ignore"), _quiet():
+                mean, std = np.nanmean(sub, 0), np.nanstd(sub, 0)
+            ax.plot(steps, mean, color=f"C{g % 10}", label=name)
+            ax.fill_between(steps, mean - std, mean + std, color=f"C{g % 10}", alpha=0.2,
+                            label="± std" if len(groups) == 1 else None)
         ax.set_xlabel("env steps per agent")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)

@@ -11,6 +11,7 @@ Imports no jax (the CLI builds every parser at start-up).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import typing
 
@@ -84,6 +85,8 @@ class TrainConfig:
     """Show a progress bar."""
     fast_compile: bool = False
     """Compile with XLA backend optimisation level 0: about 2x faster compiles, slower steps (tests, tiny CPU runs)."""
+    sweep: tuple[str, ...] = ()
+    """Hyper-parameters that differ between the agents of one vmapped program, NAME=V1,V2,... (NAME: actor_lr, critic_lr, alpha_lr, gamma, tau): the agents run every combination, agent i the (i mod combinations)-th; seeds must be a multiple of the combinations."""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     """Env fields (flags --env.NAME)."""
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
@@ -114,11 +117,36 @@ class TrainConfig:
         check(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau!r}")
         check(self.target_entropy is None or math.isfinite(self.target_entropy),
               f"target_entropy must be finite or None, got {self.target_entropy!r}")
+        settings = self.sweep_settings            # parses and checks every value
+        check(self.seeds % len(settings) == 0,
+              f"sweep has {len(settings)} combinations; seeds ({self.seeds}) must be a multiple of "
+              f"that (seeds {len(settings)}: one agent each; agent i runs combination "
+              f"i mod {len(settings)})")
         check(isinstance(self.world, str) and self.world != "", "world must be a name or a path")
         check(isinstance(self.env, EnvConfig), f"env must be an EnvConfig, got {type(self.env)}")
         check(isinstance(self.model, ModelConfig),
               f"model must be a ModelConfig, got {type(self.model)}")
         self.model.check_image(self.image_shape)
+
+    @property
+    def sweep_settings(self) -> list[dict]:
+        """The sweep's combinations, {NAME: value} each, in grid order (the last name varies
+        fastest); [{}] without a sweep."""
+        grid = parse_sweep(self.sweep)
+        settings = [dict(zip(grid, values)) for values in itertools.product(*grid.values())]
+        for setting in settings:   # each combination must be a valid config of its own
+            if setting:
+                try:
+                    dataclasses.replace(self, sweep=(), **setting)
+                except GTRLError as e:
+                    raise GTRLError(f"sweep combination {setting}: {e}") from None
+        return settings
+
+    def agent_rates(self) -> list[dict]:
+        """Per agent, the value of every SWEEPABLE field (its combination's, else the config's)."""
+        settings = self.sweep_settings
+        return [{**{k: getattr(self, k) for k in SWEEPABLE}, **settings[i % len(settings)]}
+                for i in range(self.seeds)]
 
     @property
     def num_chunks(self) -> int:
@@ -137,6 +165,32 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclass_flags.to_dict(self)
+
+
+# Fields a sweep may vary between the agents of one program: they reach it as per-agent arrays
+# (gtrl_jax.sac.Rates), not as constants, so they vmap like the seeds.
+SWEEPABLE = ("actor_lr", "critic_lr", "alpha_lr", "gamma", "tau")
+
+
+def parse_sweep(entries) -> dict[str, tuple[float, ...]]:
+    """{NAME: (values...)} from NAME=V1,V2,... entries (GTRLError naming what is wrong)."""
+    grid = {}
+    for entry in entries:
+        name, eq, values = str(entry).partition("=")
+        name = name.strip().replace("-", "_")
+        if not eq or name not in SWEEPABLE:
+            raise GTRLError(f"sweep entry {entry!r}: expected NAME=V1,V2,... with NAME one of "
+                            f"{list(SWEEPABLE)}")
+        if name in grid:
+            raise GTRLError(f"sweep entry {entry!r}: {name} is swept twice")
+        try:
+            grid[name] = tuple(float(v) for v in values.split(","))
+        except ValueError:
+            raise GTRLError(f"sweep entry {entry!r}: values must be numbers separated by commas "
+                            f"(e.g. actor_lr=1e-3,3e-4)") from None
+        if len(set(grid[name])) != len(grid[name]):
+            raise GTRLError(f"sweep entry {entry!r}: a value is repeated")
+    return grid
 
 
 # What `gtrl train --init` changes, unless a flag sets the field: the hot start from a

@@ -5,6 +5,8 @@
     gtrl train --out runs/paper --resume [--total-steps 200000]
     gtrl train --preset paper --out runs/ft --init pretrained.npz   # DIL encoder + actor
     gtrl train --preset demo --out runs/dr --randomize --env.dr-hue 0.15   # domain randomisation
+    gtrl train --preset fast --out runs/lr --seeds 8 --sweep actor_lr=1e-3,3e-4 critic_lr=1e-3,3e-4
+        # 4 learning-rate combinations x 2 agents in one vmapped program (RUN/sweep.csv)
 
 RUN/ holds config.json (the resolved TrainConfig), metrics.csv, metrics_per_seed.csv, tb/,
 learning_curve.png and checkpoints/ (see train/run.py, train/run_log.py, train/checkpoint.py).
@@ -128,4 +130,7 @@ def run(args) -> int:
         print(f"gtrl train: {args.out}: {summary['env_steps']} env steps/agent, return "
               f"{summary['return']:.1f} ± {summary['return_std']:.1f}, success "
               f"{summary['success_rate']:.2f} (last chunk, mean ± std over {cfg.seeds} seed(s))")
+        for g in summary.get("per_combination", ()):
+            print(f"  {g['label']}: return {g['return']:.1f}, success {g['success_rate']:.2f} "
+                  f"(last chunk, mean of {g['agents']} agent(s))")
     return 0
