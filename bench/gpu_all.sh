@@ -14,7 +14,9 @@
 # envdr (env throughput with domain randomisation and with 8 pedestrians), envmjx (ENV_ARGS
 # with physics=mjx: mjx.step instead of the closed-form substep),
 # tts (bench/time_to_success.py: wall time until a preset reaches a success rate, TTS_ARGS),
-# compile (bench/compile_time.py: cold compile seconds of the chunk per physics, COMPILE_ARGS).
+# compile (bench/compile_time.py: cold compile seconds of the chunk per physics, COMPILE_ARGS),
+# compilenoat (the same, closed-form physics, with XLA's GEMM autotuning off: how much of a
+# cold GPU compile is autotuning).
 set -u
 OUT=${OUT:-/tmp/gpu_all}
 STAGE=$(mktemp -d)
@@ -81,13 +83,16 @@ for s in $STEPS; do
            done ;;
     compile) step compile "${COMPILE_CAP:-150}" python3 bench/compile_time.py $COMPILE_ARGS \
                --out "$STAGE/compile_time_gpu.json" ;;
+    compilenoat) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" step compile_noautotune \
+                   "${COMPILE_NOAT_CAP:-70}" python3 bench/compile_time.py $COMPILE_ARGS \
+                   --physics closed_form --out "$STAGE/compile_time_gpu_noautotune.json" ;;
     tts) step tts "${TTS_CAP:-300}" python3 bench/time_to_success.py $TTS_ARGS \
            --out "$STAGE/time_to_success.json" ;;
     planner) for w in ${PLANNER_WORLDS:-lab office}; do
                step "planner_$w" "${PLANNER_CAP:-150}" python3 -m train.cli baseline --world "$w" \
                  --batch 1000 --json "$STAGE/baseline_dwa_$w.json"
              done ;;
-    *) echo "unknown step $s (env, envmjx, train, gvv, profile, study, planner, envdr, tts, compile)" | tee -a "$OUT/summary.txt" ;;
+    *) echo "unknown step $s (env, envmjx, train, gvv, profile, study, planner, envdr, tts, compile, compilenoat)" | tee -a "$OUT/summary.txt" ;;
   esac
 done
 true
