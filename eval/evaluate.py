@@ -48,15 +48,19 @@ def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json
     env = make_env(world, env_cfg)
     nets = make_networks(cfg.model, cfg.image_shape)
     results, labels = [], []
+    settings = cfg.sweep_settings          # [{}] unless the run swept hyper-parameters
     for a in agent_indices(agents, cfg.seeds):
         agent_params = jax.tree_util.tree_map(lambda x: x[a], params)
         res = protocol.evaluate(env, nets, agent_params, world, cfg.env.max_steps, cfg.env.dt,
                                 eval_seeds, episodes, fast_compile_options(cfg.fast_compile))
+        swept = settings[a % len(settings)]
         res.update(agent=a, seed=cfg.seed + a, checkpoint_chunk=meta["chunk"],
-                   env_steps=meta["env_steps"], env_overrides=dict(env_overrides or {}))
+                   env_steps=meta["env_steps"], env_overrides=dict(env_overrides or {}),
+                   **({"sweep": swept} if swept else {}))
         results.append(res)
-        labels.append(f"agent {a} (seed {cfg.seed + a}), chunk {meta['chunk']}, "
-                      f"{meta['env_steps']} env steps")
+        labels.append(f"agent {a} (seed {cfg.seed + a}"
+                      + "".join(f"; {k}={v:g}" for k, v in swept.items())
+                      + f"), chunk {meta['chunk']}, {meta['env_steps']} env steps")
     if json_path is None:
         out_dir = pathlib.Path(run_dir) / "eval"
         out_dir.mkdir(exist_ok=True)

@@ -157,6 +157,11 @@ def test_a_sweep_runs_each_combination_as_the_run_of_its_values(smoke_run, tmp_p
     assert [g["label"] for g in summary["per_combination"]] == [f"actor_lr={lr:g}",
                                                                 f"actor_lr={lr / 4:g}"]
     assert (tmp_path / "sweep" / "learning_curve.png").stat().st_size > 1000
+    from eval.evaluate import evaluate_run     # gtrl eval names each agent's combination
+    ev = evaluate_run(tmp_path / "sweep", None, None, 1, 1, agents="1",
+                      json_path=tmp_path / "ev.json")
+    assert ev["results"][0]["sweep"] == {"actor_lr": lr / 4}
+    assert f"; actor_lr={lr / 4:g})" in ev["table"]
 
 
 @pytest.mark.parametrize("sweep, seeds, message", [

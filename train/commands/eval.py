@@ -6,7 +6,8 @@
     gtrl eval --run runs/dr --randomize held-out     # wider randomisation than training saw
     gtrl eval --run runs/demo --pedestrians 8        # the same policy among 8 pedestrians
 
-Prints a table per agent (per evaluation seed, then mean ± std) and writes JSON
+Prints a table per agent (per evaluation seed, then mean ± std; a sweep's agents name their
+combination) and writes JSON
 (default RUN/eval/<world>_chunk<N>.json).
 """
 from __future__ import annotations
