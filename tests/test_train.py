@@ -171,6 +171,7 @@ def test_a_sweep_runs_each_combination_as_the_run_of_its_values(smoke_run, tmp_p
     (("tau=0.01,x",), 2, "numbers separated by commas"),
     (("tau=0.01", "tau=0.02"), 1, "swept twice"),
     (("tau=0.01,0.01",), 2, "repeated"),
+    ("actor_lr=1e-3", 1, "must be a tuple"),
 ])
 def test_bad_sweeps_are_refused_with_what_to_do(sweep, seeds, message):
     with pytest.raises(GTRLError, match=message):

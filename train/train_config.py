@@ -117,6 +117,8 @@ class TrainConfig:
         check(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau!r}")
         check(self.target_entropy is None or math.isfinite(self.target_entropy),
               f"target_entropy must be finite or None, got {self.target_entropy!r}")
+        check(isinstance(self.sweep, tuple) and all(isinstance(e, str) for e in self.sweep),
+              f"sweep must be a tuple of 'NAME=V1,V2,...' strings, got {self.sweep!r}")
         settings = self.sweep_settings            # parses and checks every value
         check(self.seeds % len(settings) == 0,
               f"sweep has {len(settings)} combinations; seeds ({self.seeds}) must be a multiple of "
