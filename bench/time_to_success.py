@@ -167,7 +167,7 @@ def main(argv=None) -> int:
                         "train from them with the --init hot start")
     p.add_argument("--episodes", type=int, default=200, help="demonstrations with --gtrl")
     p.add_argument("--pretrain-epochs", type=int, default=40)
-    p.add_argument("--sweep", nargs="*", default=[], metavar="NAME=V1,V2,...",
+    p.add_argument("--sweep", nargs="+", default=[], metavar="NAME=V1,V2,...",
                    help="hyper-parameter combinations as agents (gtrl train --sweep)")
     p.add_argument("--set", nargs="*", default=[], metavar="[env.|model.]FIELD=VALUE",
                    help="config overrides, e.g. num_envs=128 model.dtype=bfloat16")

@@ -41,6 +41,7 @@ def test_unknown_flag_is_an_argparse_error(tmp_path):
     (["--stop-after", "0"], "--stop-after must be >= 1"),
     (["--sweep", "actor_lr=1e-3,3e-4,1e-4", "--seeds", "2"], "seeds (2) must be a multiple"),
     (["--sweep", "lr=1e-3"], "NAME one of ['actor_lr'"),
+    (["--sweep", "tau=0.01,0.02", "--tau", "0.05"], "--tau and --sweep tau=... both set tau"),
 ])
 def test_bad_overrides_give_clear_errors(flags, message, tmp_path, capsys):
     try:

@@ -161,3 +161,11 @@ def test_divergence_message_blames_the_init_file_when_there_is_one():
         run_log.check_finite(0, metrics)
     with pytest.raises(run_log.TrainingDiverged, match="pre-trained weights in p.npz"):
         run_log.check_finite(0, metrics, "the run started from the pre-trained weights in p.npz")
+
+
+def test_divergence_message_of_a_sweep_names_the_combination():
+    metrics = {"critic_loss": np.array([0.0, np.inf]), "actor_loss": np.array([0.0, 0.0]),
+               "alpha_loss": np.array([0.0, 0.0])}
+    with pytest.raises(run_log.TrainingDiverged,
+                       match=r"seed\(s\) \[1\]: actor_lr=0.01\).*start a new run without"):
+        run_log.check_finite(3, metrics, combos={0: "actor_lr=0.001", 1: "actor_lr=0.01"})

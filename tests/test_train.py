@@ -171,6 +171,7 @@ def test_a_sweep_runs_each_combination_as_the_run_of_its_values(smoke_run, tmp_p
     (("tau=0.01,x",), 2, "numbers separated by commas"),
     (("tau=0.01", "tau=0.02"), 1, "swept twice"),
     (("tau=0.01,0.01",), 2, "repeated"),
+    (("tau=0.01,0.0100000001",), 2, "repeated"),       # the same float32
     ("actor_lr=1e-3", 1, "must be a tuple"),
 ])
 def test_bad_sweeps_are_refused_with_what_to_do(sweep, seeds, message):
@@ -302,6 +303,13 @@ def test_corrupt_mismatched_and_partial_checkpoints(smoke_run, tmp_path):
     # Resuming a finished-with-another-config folder through the CLI checks the config too.
     meta = checkpoint.Checkpoints(smoke_run["dir"], read_only=True).read_meta()
     assert checkpoint.config_mismatch(meta["config"], tc.build(SMOKE, {"gamma": 0.9}).to_dict())
+    # a checkpoint written before a TrainConfig field existed (sweep, say) resumes: the
+    # missing field counts as its default, any real difference still shows
+    from train.run import checkpoint_config_diffs
+    older = {k: v for k, v in meta["config"].items() if k != "sweep"}
+    assert checkpoint_config_diffs(older, SMOKE) == []
+    assert checkpoint_config_diffs(older, tc.build(SMOKE, {"gamma": 0.9})) == [
+        f"gamma: checkpoint {SMOKE.gamma!r} vs now 0.9"]
 
 
 def test_init_from_pretrained_export(smoke_run, tmp_path):

@@ -132,6 +132,19 @@ class StopRequest:
             signal.signal(sig, old)
 
 
+def checkpoint_config_diffs(saved: dict, cfg) -> list[str]:
+    """What differs between a checkpoint's config and cfg; fields added to TrainConfig since
+    the checkpoint was written count as their defaults (an older run folder still resumes)."""
+    from train import checkpoint
+    from train import train_config as tc
+
+    try:
+        saved = tc.from_dict(saved).to_dict()
+    except GTRLError:       # fields this version does not know: compared as saved
+        pass
+    return checkpoint.config_mismatch(saved, cfg.to_dict())
+
+
 def train(cfg, out_dir, resume: bool = False, init_path=None, stop_after: int | None = None,
           preset: str = "", program=None, deadline: float | None = None) -> dict | None:
     """Run (or continue) training into `out_dir`; returns the last chunk's summary row, with
@@ -162,7 +175,7 @@ def _train_locked(cfg, out, prog, resume, init_params, init_path, stop_after, pr
     if resume:
         with checkpoint.Checkpoints(out, read_only=True) as ckpts:
             state, meta = ckpts.restore(prog.abstract_state())
-        diffs = checkpoint.config_mismatch(meta["config"], cfg.to_dict())
+        diffs = checkpoint_config_diffs(meta["config"], cfg)
         if diffs:
             raise GTRLError(f"checkpoint in {out} was written with another config "
                             f"({'; '.join(diffs[:3])}); start a new run folder")
@@ -183,7 +196,7 @@ def _train_locked(cfg, out, prog, resume, init_params, init_path, stop_after, pr
     logger = run_log.RunLogger(out, cfg.num_chunks * cfg.chunk_steps, cfg.seeds,
                                start_chunk=start, start_steps=start * cfg.chunk_steps,
                                progress=cfg.progress and lead, enabled=lead, diverged_hint=hint,
-                               groups=run_log.sweep_groups(cfg))
+                               groups=run_log.sweep_groups(cfg) if cfg.sweep else None)
     if cfg.sweep and lead:
         run_log.write_sweep_table(cfg, out / "sweep.csv")
     updates_before = loop.to_numpy(state.agent.updates).reshape(-1)[0] if resume else 0

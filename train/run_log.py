@@ -36,9 +36,10 @@ class TrainingDiverged(GTRLError):
     """A loss became NaN/inf: training stops; the last checkpoint is the last good state."""
 
 
-def check_finite(chunk: int, metrics: dict, hint: str = "") -> None:
+def check_finite(chunk: int, metrics: dict, hint: str = "", combos=None) -> None:
     """Raise TrainingDiverged if any seed's loss of this chunk is NaN or inf; `hint` names a
-    likelier cause than the learning rates (pre-trained weights, say)."""
+    likelier cause than the learning rates (pre-trained weights, say); `combos`: each agent's
+    sweep combination label (a sweep's run)."""
     for key in LOSS_KEYS:
         values = np.asarray(metrics[key], dtype=np.float64)
         bad = np.flatnonzero(~np.isfinite(values))
@@ -46,8 +47,13 @@ def check_finite(chunk: int, metrics: dict, hint: str = "") -> None:
             cause = (f"Check them first ({hint}); then lower the learning rates or check the "
                      f"reward scale" if hint else
                      "Lower the learning rates or check the reward scale, then resume")
+            which = ""
+            if combos:
+                which = ": " + ", ".join(sorted({combos[i] for i in bad}))
+                cause = ("A resumed run keeps its sweep: start a new run without the diverging "
+                         "combination(s) (RUN/sweep.csv lists them)")
             raise TrainingDiverged(
-                f"{key} became {values[bad[0]]} in chunk {chunk} (seed(s) {bad.tolist()}); "
+                f"{key} became {values[bad[0]]} in chunk {chunk} (seed(s) {bad.tolist()}{which}); "
                 f"stopped without saving this chunk, the newest checkpoint is the last good "
                 f"state. {cause}")
 
@@ -158,7 +164,7 @@ class RunLogger:
                  start_steps: int = 0, progress: bool = True, tensorboard: bool = True,
                  enabled: bool = True, diverged_hint: str = "", groups=None):
         self.dir = pathlib.Path(run_dir)
-        self.groups = groups           # sweep_groups: the learning curve's lines
+        self.groups = groups           # a sweep's sweep_groups: the learning curve's lines
         self.last_rows: list[dict] = []
         self.diverged_hint = diverged_hint
         self.enabled = enabled
@@ -184,7 +190,10 @@ class RunLogger:
     def log_chunk(self, chunk: int, metrics: dict, steps_this_chunk: int,
                   updates_this_chunk: int, seconds: float) -> dict:
         """Check, write and display one chunk; `metrics` maps names to (seeds,) arrays."""
-        check_finite(chunk, metrics, self.diverged_hint)
+        combos = None
+        if self.groups:              # a sweep's run: name each agent's combination
+            combos = {a: label for label, agents in self.groups for a in agents}
+        check_finite(chunk, metrics, self.diverged_hint, combos)
         rows = per_seed_rows(chunk, metrics)
         self.last_rows = rows
         if not self.enabled:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import struct
 import typing
 
 from gtrl_common import dataclass_flags
@@ -190,8 +191,8 @@ def parse_sweep(entries) -> dict[str, tuple[float, ...]]:
         except ValueError:
             raise GTRLError(f"sweep entry {entry!r}: values must be numbers separated by commas "
                             f"(e.g. actor_lr=1e-3,3e-4)") from None
-        if len(set(grid[name])) != len(grid[name]):
-            raise GTRLError(f"sweep entry {entry!r}: a value is repeated")
+        if len({struct.pack("f", v) for v in grid[name]}) != len(grid[name]):  # as float32
+            raise GTRLError(f"sweep entry {entry!r}: a value is repeated (in float32)")
     return grid
 
 

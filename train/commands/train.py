@@ -71,6 +71,10 @@ def resolve(args):
         from envs.randomization import ranges
         env_kw = {**ranges(args.randomize), **env_kw}
     model_kw = dataclass_flags.overrides(args, ModelConfig, prefix="model.")
+    swept = sorted(set(tc.parse_sweep(train_kw.get("sweep", ()))) & set(train_kw))
+    if swept:
+        raise GTRLError(f"--{swept[0].replace('_', '-')} and --sweep {swept[0]}=... both set "
+                        f"{swept[0]}: keep one (the sweep gives each agent its value)")
     if args.resume:
         if args.init:
             raise GTRLError("--init only applies to a new run; --resume continues from the "
