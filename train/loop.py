@@ -41,6 +41,7 @@ from envs.wrappers import batched_autoreset_step
 from gtrl_jax import replay as rb
 from gtrl_jax import sac
 from gtrl_common.errors import check
+from train.train_config import SWEEPABLE
 
 TRACES = {"chunk": 0}   # incremented each time the chunk program is traced (tests: no retrace)
 
@@ -334,7 +335,6 @@ def program_key(cfg) -> str:
                  "random_steps", "init_alpha", "actor_delay", "bc_weight", "bc_decay"):
         d.pop(name, None)      # seed feeds init's keys, the rest Program.schedule: arguments
     if d.get("sweep"):   # with a sweep every agent's rates are arguments (sac.Rates)
-        from train.train_config import SWEEPABLE
         for name in SWEEPABLE:
             d.pop(name, None)
     d["sweep"] = bool(d.get("sweep"))

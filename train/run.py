@@ -193,10 +193,11 @@ def _train_locked(cfg, out, prog, resume, init_params, init_path, stop_after, pr
         return None
     hint = (f"the run started from the pre-trained weights in {init_path} (finite when "
             f"loaded): they may be far off this run's scale" if init_path else "")
+    groups = run_log.sweep_groups(cfg) if cfg.sweep else None
     logger = run_log.RunLogger(out, cfg.num_chunks * cfg.chunk_steps, cfg.seeds,
                                start_chunk=start, start_steps=start * cfg.chunk_steps,
                                progress=cfg.progress and lead, enabled=lead, diverged_hint=hint,
-                               groups=run_log.sweep_groups(cfg) if cfg.sweep else None)
+                               groups=groups)
     if cfg.sweep and lead:
         run_log.write_sweep_table(cfg, out / "sweep.csv")
     updates_before = loop.to_numpy(state.agent.updates).reshape(-1)[0] if resume else 0
@@ -230,7 +231,6 @@ def _train_locked(cfg, out, prog, resume, init_params, init_path, stop_after, pr
     finally:
         logger.close()
         ckpts.close()
-    if summary is not None and cfg.sweep:
-        summary = {**summary, "per_combination": run_log.by_group(logger.last_rows,
-                                                                  run_log.sweep_groups(cfg))}
+    if summary is not None and groups:
+        summary = {**summary, "per_combination": run_log.by_group(logger.last_rows, groups)}
     return summary

@@ -165,6 +165,8 @@ class RunLogger:
                  enabled: bool = True, diverged_hint: str = "", groups=None):
         self.dir = pathlib.Path(run_dir)
         self.groups = groups           # a sweep's sweep_groups: the learning curve's lines
+        # a sweep's run: each agent's combination, named when it diverges
+        self.combos = {a: label for label, agents in groups for a in agents} if groups else None
         self.last_rows: list[dict] = []
         self.diverged_hint = diverged_hint
         self.enabled = enabled
@@ -190,10 +192,7 @@ class RunLogger:
     def log_chunk(self, chunk: int, metrics: dict, steps_this_chunk: int,
                   updates_this_chunk: int, seconds: float) -> dict:
         """Check, write and display one chunk; `metrics` maps names to (seeds,) arrays."""
-        combos = None
-        if self.groups:              # a sweep's run: name each agent's combination
-            combos = {a: label for label, agents in self.groups for a in agents}
-        check_finite(chunk, metrics, self.diverged_hint, combos)
+        check_finite(chunk, metrics, self.diverged_hint, self.combos)
         rows = per_seed_rows(chunk, metrics)
         self.last_rows = rows
         if not self.enabled:

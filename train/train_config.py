@@ -120,7 +120,13 @@ class TrainConfig:
               f"target_entropy must be finite or None, got {self.target_entropy!r}")
         check(isinstance(self.sweep, tuple) and all(isinstance(e, str) for e in self.sweep),
               f"sweep must be a tuple of 'NAME=V1,V2,...' strings, got {self.sweep!r}")
-        settings = self.sweep_settings            # parses and checks every value
+        settings = self.sweep_settings            # parses every value
+        for setting in settings:   # each combination must be a valid config of its own
+            if setting:
+                try:
+                    dataclasses.replace(self, sweep=(), **setting)
+                except GTRLError as e:
+                    raise GTRLError(f"sweep combination {setting}: {e}") from None
         check(self.seeds % len(settings) == 0,
               f"sweep has {len(settings)} combinations; seeds ({self.seeds}) must be a multiple of "
               f"that (seeds {len(settings)}: one agent each; agent i runs combination "
@@ -136,14 +142,7 @@ class TrainConfig:
         """The sweep's combinations, {NAME: value} each, in grid order (the last name varies
         fastest); [{}] without a sweep."""
         grid = parse_sweep(self.sweep)
-        settings = [dict(zip(grid, values)) for values in itertools.product(*grid.values())]
-        for setting in settings:   # each combination must be a valid config of its own
-            if setting:
-                try:
-                    dataclasses.replace(self, sweep=(), **setting)
-                except GTRLError as e:
-                    raise GTRLError(f"sweep combination {setting}: {e}") from None
-        return settings
+        return [dict(zip(grid, values)) for values in itertools.product(*grid.values())]
 
     def agent_rates(self) -> list[dict]:
         """Per agent, the value of every SWEEPABLE field (its combination's, else the config's)."""
