@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         log = logging.getLogger(name)      # counted here, not printed
         log.handlers = [census if name == "jax._src.dispatch" else logging.NullHandler()]
         log.propagate = False
-    from train.cli import main as gtrl
+    from cli.main import main as gtrl
 
     t0 = time.perf_counter()
     rc = gtrl(command)

@@ -57,7 +57,7 @@ pack() {  # checkpoints (replay included) and demonstrations are GBs at paper sc
 # shellcheck disable=SC2086  # the *_ARGS are word lists
 for s in $STEPS; do
   case $s in
-    env) step env "${ENV_CAP:-150}" python3 -m train.cli bench-env $ENV_ARGS \
+    env) step env "${ENV_CAP:-150}" python3 -m cli bench-env $ENV_ARGS \
            --json "$STAGE/env_throughput_gpu.json" ;;
     train) step train "${TRAIN_CAP:-240}" python3 bench/train_throughput.py $TRAIN_ARGS \
              --out "$STAGE/train_throughput.json" ;;
@@ -71,12 +71,12 @@ for s in $STEPS; do
                step "profile_v$i" "${PROFILE_VARIANT_CAP:-90}" python3 bench/profile_train.py \
                  --preset paper --seeds 5 --trace --set $v --out "$STAGE/profile_train_v$i.json"
              done ;;
-    study) step study "${STUDY_CAP:-500}" python3 -m train.cli study --scale paper \
+    study) step study "${STUDY_CAP:-500}" python3 -m cli study --scale paper \
              --out "$STAGE/study_paper" --no-progress $STUDY_ARGS ;;
-    envmjx) step env_mjx "${ENV_CAP:-150}" python3 -m train.cli bench-env $ENV_ARGS --set physics=mjx \
+    envmjx) step env_mjx "${ENV_CAP:-150}" python3 -m cli bench-env $ENV_ARGS --set physics=mjx \
               --json "$STAGE/env_throughput_gpu_mjx_physics.json" ;;
     envdr) for v in "--randomize" "--set pedestrians=8"; do    # the cost of DR and of a crowd
-             step "env_$(echo "$v" | tr -dc a-z0-9)" "${ENV_CAP:-150}" python3 -m train.cli \
+             step "env_$(echo "$v" | tr -dc a-z0-9)" "${ENV_CAP:-150}" python3 -m cli \
                bench-env --n-envs 1024 4096 --sizes 160x120 80x60 --raycasters analytic \
                --steps 20 --repeats 3 --max-seconds 90 $v \
                --json "$STAGE/env_throughput_gpu_$(echo "$v" | tr -dc a-z0-9).json"
@@ -89,7 +89,7 @@ for s in $STEPS; do
     tts) step tts "${TTS_CAP:-300}" python3 bench/time_to_success.py $TTS_ARGS \
            --out "$STAGE/time_to_success.json" ;;
     planner) for w in ${PLANNER_WORLDS:-lab office}; do
-               step "planner_$w" "${PLANNER_CAP:-150}" python3 -m train.cli baseline --world "$w" \
+               step "planner_$w" "${PLANNER_CAP:-150}" python3 -m cli baseline --world "$w" \
                  --batch 1000 --json "$STAGE/baseline_dwa_$w.json"
              done ;;
     *) echo "unknown step $s (env, envmjx, train, gvv, profile, study, planner, envdr, tts, compile, compilenoat)" | tee -a "$OUT/summary.txt" ;;

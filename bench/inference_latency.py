@@ -4,7 +4,7 @@
     python bench/inference_latency.py --peer onnxruntime [--peer-variant plain,goal_row] [--ort-profile]
 
 Builds the default actor (random init: latency does not depend on the values), exports it,
-loads it with `gtrl_jax.inference` and times `policy.act` on fresh random observations
+loads it with `gtrl_jax.runtime.inference` and times `policy.act` on fresh random observations
 (16 of them in turn, so caches are as cold as on a robot). BLAS thread counts are pinned to
 --blas-threads (default 1) before numpy is imported (OMP/OpenBLAS/MKL; also through
 threadpoolctl when it is installed); --openblas-core sets OPENBLAS_CORETYPE the same way, and
@@ -195,8 +195,8 @@ def main() -> None:
     import jax
 
     from envs.env_config import EnvConfig
-    from gtrl_jax import inference
-    from gtrl_jax.robot import FrameStacker
+    from gtrl_jax.runtime import inference
+    from gtrl_jax.runtime.robot import FrameStacker
     from gtrl_jax.export import export_policy
     from gtrl_jax.model_config import ModelConfig
     from gtrl_jax.networks import make_networks

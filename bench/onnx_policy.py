@@ -4,7 +4,7 @@
     model = build_onnx("policy.npz", "goal_row")         # onnx.ModelProto, checked
     save_onnx("policy.npz", "policy.onnx", "plain")
 
-The graph computes what `gtrl_jax.inference.Policy.act_normalized(image, goal)` computes, but
+The graph computes what `gtrl_jax.runtime.inference.Policy.act_normalized(image, goal)` computes, but
 follows the Flax model literally (gtrl_jax/encoders.py, networks.py) instead of the runtime's
 folded weights: inputs `image` uint8 (H, W, C·K) and `goal` float32 (2,), output `action`
 float32 (2,) = tanh(actor mean). Tokens are (T, D) matrices (batch 1, no batch axis).
@@ -128,7 +128,7 @@ def _transformer(g, image, goal, m, kind, goal_row, gelu, shape):
     x = g.linear(g.op("Div", p, g.const(255.0)), "encoder/patch_embed")
     pool = "goal" if kind == "got" else m["vit_pool"]
     if kind == "vit" and m["vit_posemb"] == "sincos":
-        from gtrl_jax.weight_folding import sincos_posemb
+        from gtrl_jax.runtime.weight_folding import sincos_posemb
         x = g.op("Add", x, g.const(sincos_posemb(rows, cols, m["dim"]), "sincos_posemb"))
     if kind == "got":
         x = g.op("Concat", g.linear(g.reshape(goal, [1, 2]), "encoder/goal_token"), x, axis=0)

@@ -62,6 +62,7 @@ def run(args) -> dict:
 
     from envs.nav_env import make_env
     from eval import protocol
+    from gtrl_jax.compile_options import fast_compile_options
     from train import loop
     from train import policies
     from train import run_log
@@ -91,7 +92,7 @@ def run(args) -> dict:
         init_params = policies.load_pretrained(pre["policy"], cfg.model, cfg.env, template)
     state = prog.init(init_params)
     env = make_env(cfg.world, cfg.env)
-    jit = loop.fast_compile_options(cfg.fast_compile)
+    jit = fast_compile_options(cfg.fast_compile)
     eval_s, deadline = 0.0, t_start + 60.0 * args.max_minutes
     for chunk in range(cfg.num_chunks):
         t_chunk = _now()

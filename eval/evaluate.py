@@ -36,7 +36,7 @@ def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json
     randomisation of envs.randomization.ranges(...), or pedestrians)."""
     from envs import make_env
     from gtrl_jax.networks import make_networks
-    from train.loop import fast_compile_options
+    from gtrl_jax.compile_options import fast_compile_options
     from train.policies import load_agents
 
     params, cfg, meta = load_agents(run_dir, chunk)
@@ -75,7 +75,7 @@ def evaluate_imitation(path, world: str, env_cfg, num_seeds: int = 20, episodes:
                        jit_options: dict | None = None) -> dict:
     """A pre-trained (imitation-only) policy file on its own, with the paper's protocol.
 
-    jit_options go to jax.jit (e.g. train.loop.fast_compile_options(True) for tiny CPU runs)."""
+    jit_options go to jax.jit (e.g. train.fast_compile_options(True) for tiny CPU runs)."""
     from envs.nav_env import make_env
     from train.policies import load_imitation_policy
 

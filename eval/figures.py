@@ -7,7 +7,7 @@ import pathlib
 
 def save_figure(fig, path, dpi: int = 110) -> pathlib.Path:
     """Write a matplotlib figure as PNG atomically (a killed study never leaves half a file)."""
-    from gtrl_jax.policy_file import write_atomic
+    from gtrl_common.atomic import write_atomic
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi)
     write_atomic(path, lambda f: f.write(buffer.getvalue()))

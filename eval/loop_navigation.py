@@ -418,7 +418,7 @@ def loop_figure(world, records_by_method: dict, path, height_px: int = 600) -> N
     the robot); a legend below. Written atomically (temp file + rename, the umask's mode)."""
     from envs.views import top_down_map
     from envs.world_catalog import load_world
-    from gtrl_jax.policy_file import write_atomic
+    from gtrl_common.atomic import write_atomic
 
     check(len(records_by_method) >= 1, "loop_figure needs at least one method")
     folder = os.path.dirname(os.path.abspath(os.fspath(path)))

@@ -177,6 +177,6 @@ def json_ready(x):
 
 def write_json(path, payload) -> None:
     """Write `payload` as JSON, atomically (temp file + rename), NaN/inf as null."""
-    from gtrl_jax.policy_file import write_atomic
+    from gtrl_common.atomic import write_atomic
     text = json.dumps(json_ready(payload), indent=1)
     write_atomic(path, lambda f: f.write(text.encode()))

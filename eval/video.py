@@ -18,7 +18,7 @@ import pathlib
 import numpy as np
 
 from gtrl_common.errors import GTRLError
-from gtrl_jax import policy_file
+from gtrl_common.atomic import umask_mode
 
 
 def record_episodes(env, nets, params, keys, max_steps: int,
@@ -138,7 +138,7 @@ def episode_frames(run_dir, world: str | None = None, episodes: int = 4, agent: 
     env = make_env(world, cfg.env)
     nets = make_networks(cfg.model, cfg.image_shape)
     keys = protocol.evaluation_keys(world, 1, episodes).reshape(-1, 2)
-    from train.loop import fast_compile_options
+    from gtrl_jax.compile_options import fast_compile_options
     recorded = record_episodes(env, nets, params, keys, cfg.env.max_steps,
                                fast_compile_options(cfg.fast_compile))
     return draw_episodes(env.world, recorded, cfg.model.grid, cfg.env.dt, progress)
@@ -169,7 +169,7 @@ def write_video(frames: list[np.ndarray], path, fps: float = 5.0) -> pathlib.Pat
         else:
             iio.imwrite(tmp, np.stack(frames), extension=".mp4", fps=fps, codec="libx264",
                         macro_block_size=1)
-        os.chmod(tmp, policy_file.umask_mode())
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     finally:
         if tmp.exists():

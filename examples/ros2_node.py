@@ -19,8 +19,8 @@ import sys
 
 import numpy as np
 
-from gtrl_jax.inference import load
-from gtrl_jax.robot import RobotLoop
+from gtrl_jax.runtime.inference import load
+from gtrl_jax.runtime.robot import RobotLoop
 
 
 def main(argv=None) -> int:

@@ -21,7 +21,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from gtrl_jax import policy_file
+from gtrl_jax.runtime import policy_file
 from gtrl_jax.encoders import Conv, Linear, check_observation, dummy_observation
 from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
@@ -78,13 +78,10 @@ class CILPolicy:
 def save(params, model_cfg: ModelConfig, path, camera) -> None:
     """Write CIL parameters + meta to `path` (a policy file of format 'gtrl-cil', atomic);
     `camera`: the EnvConfig of the demonstrations (see policy_file.policy_meta)."""
-    from gtrl_jax.export import flatten
+    from gtrl_jax.export import flatten, write_policy_file
 
     meta = policy_file.policy_meta(dataclasses.asdict(model_cfg), camera, fmt=FORMAT)
-    try:
-        policy_file.write(path, flatten(params), meta)
-    except policy_file.PolicyFileError as e:
-        raise GTRLError(str(e)) from None
+    write_policy_file(path, flatten(params), meta)
 
 
 def load(path) -> tuple[dict, ModelConfig, dict]:

@@ -33,3 +33,9 @@ def option_known(name: str, value) -> bool:
 def quick_compile() -> dict:
     """The `compiler_options` of jax.jit for a program that should compile fast."""
     return {**LEVEL_0, **{k: v for k, v in CPU_QUICK.items() if option_known(k, v)}}
+
+
+def fast_compile_options(fast: bool) -> dict:
+    """jax.jit kwargs for quicker compiles when `fast` (backend optimisation level 0, the CPU's
+    loop emitters; slower steps), none otherwise."""
+    return {"compiler_options": quick_compile()} if fast else {}

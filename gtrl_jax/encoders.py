@@ -42,7 +42,7 @@ import jax.numpy as jnp
 
 from gtrl_common.errors import GTRLError
 from gtrl_jax.attention_perturbation import AttentionPerturbation
-from gtrl_jax.weight_folding import sincos_posemb  # numpy; shared with the robot runtime
+from gtrl_jax.runtime.weight_folding import sincos_posemb  # numpy; shared with the robot runtime
 from gtrl_jax.model_config import ModelConfig
 
 __all__ = ["ModelConfig", "GoT", "ViT", "ConvNet", "make_encoder", "check_observation",

@@ -1,6 +1,6 @@
-"""Export an actor (encoder + head) to a policy file for `gtrl_jax.inference`, and its JAX twin.
+"""Export an actor (encoder + head) to a policy file for `gtrl_jax.runtime.inference`, and its JAX twin.
 
-The file format is gtrl_jax/policy_file.py's: one float32 array per parameter under its
+The file format is gtrl_jax/runtime/policy_file.py's: one float32 array per parameter under its
 '/'-joined Flax name ('encoder/block_0/qkv/kernel', 'actor/mean/bias', ...) and a `__meta__`
 entry with the format name and version, the full ModelConfig, the image size, channels,
 frame stack, goal normaliser λ, the action mapping (v_max, ω_max) and the source.
@@ -13,8 +13,9 @@ import datetime
 
 import numpy as np
 
-from gtrl_jax import inference, policy_file
+from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
+from gtrl_jax.runtime import inference, policy_file
 from gtrl_jax.model_config import ModelConfig
 
 
@@ -28,6 +29,15 @@ def flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
         else:
             out[name] = np.asarray(value, dtype=np.float32)
     return out
+
+
+def write_policy_file(path, arrays: dict, meta: dict) -> None:
+    """Write a policy file (policy_file.payload) at `path`, atomically, in the umask's mode."""
+    try:
+        data = policy_file.payload(arrays, meta)
+    except policy_file.PolicyFileError as e:
+        raise GTRLError(f"{e} {str(path)!r}") from None
+    write_atomic(path, lambda f: np.savez(f, **data), suffix=".npz")
 
 
 def export_policy(params, model_cfg: ModelConfig, out_path, camera, source: str = "") -> dict:
@@ -47,9 +57,9 @@ def export_policy(params, model_cfg: ModelConfig, out_path, camera, source: str 
     meta["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     try:
         policy_file.validate(meta, arrays, "refusing to export")
-        policy_file.write(out_path, arrays, meta)
     except policy_file.PolicyFileError as e:
         raise GTRLError(str(e)) from None
+    write_policy_file(out_path, arrays, meta)
     return meta
 
 

@@ -6,12 +6,12 @@ import sys
 
 import pytest
 
-from train import cli
+from cli import main as cli
 from train import train_config as tc
 
 
 def _gtrl(*args):
-    return subprocess.run([sys.executable, "-m", "train.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True,
                           text=True, timeout=120)
 
 

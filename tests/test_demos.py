@@ -12,7 +12,7 @@ import pytest
 
 from train import demos
 from gtrl_common.errors import GTRLError
-from train.loop import fast_compile_options
+from gtrl_jax.compile_options import fast_compile_options
 
 SMALL_ENV = dict(image_width=16, image_height=12, max_steps=30, goal_min_distance=1.0,
                  goal_max_distance=3.0)
@@ -25,7 +25,7 @@ def tiny_demos_dir() -> str:
     from envs import make_env
     from envs.expert import Expert, ExpertConfig
     from train.demos import collect
-    from train.loop import fast_compile_options
+    from gtrl_jax.compile_options import fast_compile_options
 
     env = make_env("open_room", **SMALL_ENV)
     frames, goal, action, start, stats = collect(env, Expert(env, ExpertConfig(resolution=0.2)),
@@ -104,7 +104,7 @@ def test_collected_steps_align_with_their_own_observation():
 
 
 def test_collect_cli_errors(tmp_path):
-    from train.cli import main
+    from cli.main import main
 
     assert main(["collect", "--world", "open_room", "--episodes", "0", "--out",
                  str(tmp_path / "d")]) == 2

@@ -67,7 +67,7 @@ def test_gtrl_eval_on_a_run_is_deterministic_and_uses_the_fixed_set(run_dir, tmp
 def test_gtrl_video_writes_a_gif_of_evaluation_episodes(run_dir, tmp_path, capsys):
     import imageio.v3 as iio
 
-    from train import cli
+    from cli import main as cli
     out = tmp_path / "ep.gif"
     assert cli.main(["video", "--run", str(run_dir), "--episodes", "1", "--out", str(out)]) == 0
     frames = iio.imread(out, index=None)

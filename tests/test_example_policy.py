@@ -3,8 +3,8 @@ import pathlib
 
 import numpy as np
 
-from gtrl_jax.inference import load
-from gtrl_jax.robot import goal_state
+from gtrl_jax.runtime.inference import load
+from gtrl_jax.runtime.robot import goal_state
 
 POLICY = pathlib.Path(__file__).resolve().parents[1] / "examples" / "policies" / "gtrl_lab_demo.npz"
 

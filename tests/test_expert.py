@@ -12,7 +12,7 @@ from envs import make_env
 from envs.expert import Expert, ExpertConfig, noisy_action
 from eval.evaluate import evaluate_expert
 from gtrl_common.errors import GTRLError
-from train.loop import fast_compile_options
+from gtrl_jax.compile_options import fast_compile_options
 
 SMALL_ENV = dict(image_width=16, image_height=12, max_steps=30, goal_min_distance=1.0,
                  goal_max_distance=3.0)

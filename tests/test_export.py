@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from gtrl_jax import inference, policy_file, reference_forward
+from gtrl_jax.runtime import inference, policy_file, reference_forward
 from gtrl_common.errors import GTRLError
 from gtrl_jax.export import JaxPolicy, export_policy
 from gtrl_jax.networks import make_networks
@@ -173,8 +173,8 @@ def test_export_refuses_bad_params_and_is_atomic(exported, tmp_path):
 def test_runtime_imports_without_jax(exported):
     _, _, path = exported
     code = ("import sys, numpy as np\n"
-            "from gtrl_jax.inference import load\n"
-            "from gtrl_jax.robot import FrameStacker, RobotLoop, goal_state\n"
+            "from gtrl_jax.runtime.inference import load\n"
+            "from gtrl_jax.runtime.robot import FrameStacker, RobotLoop, goal_state\n"
             f"p = load({str(path)!r})\n"
             "m = p.meta\n"
             "img = np.zeros((m['image_height'], m['image_width'], m['channels'] * m['frames']), np.uint8)\n"
@@ -195,7 +195,7 @@ def smoke_run(smoke_run_dir):
 @pytest.mark.slow
 def test_gtrl_export_of_a_run_matches_its_jax_twin_on_env_observations(smoke_run, tmp_path):
     from envs import make_env
-    from train import cli
+    from cli import main as cli
     from train.policies import jax_policy, load_agent
 
     out = tmp_path / "policy.npz"
@@ -221,7 +221,7 @@ def test_gtrl_export_of_a_run_matches_its_jax_twin_on_env_observations(smoke_run
 
 @pytest.mark.slow
 def test_gtrl_export_bad_input(smoke_run, tmp_path, capsys):
-    from train import cli
+    from cli import main as cli
 
     cases = [(["--run", str(smoke_run), "--out", str(tmp_path / "p.npz"), "--seed", "5"],
               "out of range"),

@@ -1,8 +1,9 @@
 """The import graph follows the pipeline: nothing imports back up it, and the robot runtime
 needs numpy and the standard library only. Every import counts, also those inside functions.
 
-    gtrl_common  <-  envs  <-  train (library)  <-  eval  <-  train.cli / train.commands
-    gtrl_common  <-  gtrl_jax  <-  train (library)
+    gtrl_common  <-  envs  <-  train  <-  eval  <-  cli
+    gtrl_common  <-  gtrl_jax  <-  train
+    gtrl_jax.runtime: numpy and the standard library only
 """
 import ast
 import pathlib
@@ -11,7 +12,7 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PACKAGES = ("gtrl_common", "envs", "gtrl_jax", "train", "eval")
+PACKAGES = ("gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli")
 # layer -> the layers it may import (besides itself)
 ALLOWED = {
     "gtrl_common": set(),
@@ -22,8 +23,8 @@ ALLOWED = {
     "cli": {"gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli"},
 }
 # What a robot copies: numpy + the standard library, and each other.
-RUNTIME = {"gtrl_jax.policy_file", "gtrl_jax.inference", "gtrl_jax.robot",
-           "gtrl_jax.weight_folding", "gtrl_jax.reference_forward"}
+RUNTIME = {".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+           for p in (ROOT / "gtrl_jax" / "runtime").glob("*.py")}
 
 
 def _modules():
@@ -46,8 +47,6 @@ def _imports(path):
 
 
 def _layer(module: str) -> str:
-    if module == "train.cli" or module.startswith("train.commands"):
-        return "cli"
     return module.split(".")[0]
 
 
@@ -66,7 +65,7 @@ def test_imports_follow_the_pipeline(module):
 def test_robot_runtime_is_numpy_and_stdlib_only():
     # numpy, the standard library, and the runtime's own files (as `gtrl_jax.X` in the package,
     # as `X` when a robot copies the files side by side)
-    allowed = set(sys.stdlib_module_names) | {"numpy", "gtrl_jax"} | RUNTIME \
+    allowed = set(sys.stdlib_module_names) | {"numpy", "gtrl_jax", "gtrl_jax.runtime"} | RUNTIME \
         | {m.rsplit(".", 1)[1] for m in RUNTIME}
     for module in sorted(RUNTIME & OURS):
         foreign = sorted(m for m in GRAPH[module]       # (`from X import name` lists X.name)
@@ -102,7 +101,7 @@ def test_no_command_module_or_private_helper_is_imported_from_outside():
         source = path.read_text()
         for node in ast.walk(ast.parse(source)):
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                if node.module.startswith("train.commands") and "train/" not in str(path):
+                if node.module.startswith("cli.commands") and "/cli/" not in str(path):
                     pytest.fail(f"{path.relative_to(ROOT)} imports the command module {node.module}")
             if isinstance(node, ast.Attribute) and node.attr.startswith("_") \
                     and not node.attr.startswith("__") and isinstance(node.value, ast.Name) \

@@ -21,8 +21,8 @@ from envs.expert import Expert
 from envs.reward import goal_state
 from eval import loop_navigation as ln
 from gtrl_common.errors import GTRLError
-from gtrl_jax.policy_file import umask_mode
-from train.loop import fast_compile_options
+from gtrl_common.atomic import umask_mode
+from gtrl_jax.compile_options import fast_compile_options
 
 SMALL = dict(image_width=16, image_height=12)
 # one physics substep per control step compiles 3x faster than the default 4; the mechanics

@@ -12,7 +12,7 @@ from gtrl_common.errors import GTRLError
 from gtrl_jax.networks import make_networks
 from model_spec import spec
 from test_encoders import TINY, random_obs, rel_err
-from train.cli import main as gtrl
+from cli.main import main as gtrl
 
 
 @pytest.fixture(scope="module", params=["shared", "separate"])

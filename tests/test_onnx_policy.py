@@ -11,7 +11,7 @@ ort = pytest.importorskip("onnxruntime")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gtrl_jax import inference  # noqa: E402
+from gtrl_jax.runtime import inference  # noqa: E402
 from gtrl_jax.export import export_policy  # noqa: E402
 from gtrl_jax.networks import make_networks  # noqa: E402
 from model_spec import spec  # noqa: E402  (tests/: a ModelConfig with the env's image geometry)

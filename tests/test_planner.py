@@ -261,7 +261,7 @@ def test_vmap_over_two_envs_matches_one_by_one(env, planner):
 # ---------------------------------------------------------------------------------- CLI
 @pytest.mark.slow
 def test_gtrl_baseline_writes_json(tmp_path, capsys):
-    from train import cli
+    from cli import main as cli
 
     out = tmp_path / "b.json"
     code = cli.main(["baseline", "--planner", "dwa", "--world", "open_room", "--eval-seeds", "1",
@@ -290,7 +290,7 @@ def test_gtrl_baseline_writes_json(tmp_path, capsys):
     (["--json", "/no/such/dir/x.json"], "does not exist"),
 ])
 def test_gtrl_baseline_bad_flags_exit_2_with_one_line(argv, message, capsys):
-    from train import cli
+    from cli import main as cli
 
     try:
         code = cli.main(["baseline", *argv])
@@ -308,7 +308,7 @@ def test_a_queue_of_few_envs_runs_the_same_planner_episodes_as_all_at_once():
     # laser noise on: each episode's noise key and step index must follow it into its env
     from envs.planner import rollout
     from eval import protocol
-    from train.loop import fast_compile_options
+    from gtrl_jax.compile_options import fast_compile_options
 
     env = make_env(planner_world(), image_width=16, image_height=12, max_steps=25,
                    goal_min_distance=0.8, goal_max_distance=2.0)

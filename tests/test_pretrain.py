@@ -16,7 +16,7 @@ from train import demos as demos_io
 from train import policies
 from train import pretrain as pt
 from train import train_config as tc
-from train.loop import fast_compile_options
+from gtrl_jax.compile_options import fast_compile_options
 
 pytestmark = pytest.mark.slow   # end-to-end: `pytest -m "not slow"` skips it
 
@@ -101,7 +101,7 @@ def test_cil_baseline_trains_and_is_evaluated_as_a_policy(demos, tmp_path):
 
 
 def test_bad_inputs_are_clear_errors(demos, tmp_path):
-    from train.cli import main
+    from cli.main import main
 
     assert main(["pretrain", "--demos", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     (tmp_path / "empty").mkdir()

@@ -167,7 +167,7 @@ def test_randomised_robot_is_never_inside_an_obstacle_and_episodes_redraw():
 
 @pytest.mark.slow                        # a render compile through the CLI (~13 s)
 def test_render_randomize_writes_a_grid(tmp_path):
-    from train import cli
+    from cli import main as cli
     out = tmp_path / "dr.png"
     assert cli.main(["render", "--randomize", "--same-pose", "--count", "2", "--width", "16",
                      "--height", "12", "--out", str(out), "--no-map"]) == 0
@@ -177,7 +177,7 @@ def test_render_randomize_writes_a_grid(tmp_path):
 def test_train_randomize_flag_resolves_the_ranges(tmp_path, capsys):
     import json
 
-    from train import cli
+    from cli import main as cli
     assert cli.main(["train", "--preset", "smoke", "--out", str(tmp_path / "r"), "--randomize",
                      "--env.dr-hue", "0.15", "--print-config"]) == 0
     env = json.loads(capsys.readouterr().out)["env"]

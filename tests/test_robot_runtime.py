@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from gtrl_jax.robot import FrameStacker, RobotLoop, goal_state, resize_frame
+from gtrl_jax.runtime.robot import FrameStacker, RobotLoop, goal_state, resize_frame
 
 
 def test_goal_state_hand_values():
@@ -121,7 +121,7 @@ def test_goal_queue_against_the_simulator():
     import jax
 
     from envs import make_env
-    from gtrl_jax import policy_file
+    from gtrl_jax.runtime import policy_file
 
     env = make_env("open_room", image_width=16, image_height=12, image_noise_std=0.0)
     meta = policy_file.policy_meta({"encoder": "got"}, env.config)

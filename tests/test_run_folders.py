@@ -12,8 +12,9 @@ import time
 import numpy as np
 import pytest
 
-from gtrl_jax import policy_file
-from train import checkpoint, cli, run, run_log
+from gtrl_jax.runtime import policy_file
+from cli import main as cli
+from train import checkpoint, run, run_log
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = ["train", "--preset", "smoke", "--no-progress"]
@@ -87,7 +88,7 @@ def test_second_process_on_a_run_folder_is_refused(tmp_path, capsys, smoke_run_d
 @pytest.mark.slow
 def test_sigterm_saves_a_checkpoint_and_says_resume(tmp_path):
     out = tmp_path / "r"
-    cmd = [sys.executable, "-m", "train.cli", *SMOKE, "--out", str(out), "--total-steps",
+    cmd = [sys.executable, "-m", "cli", *SMOKE, "--out", str(out), "--total-steps",
            "100000", "--checkpoint-every", "1000"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
@@ -99,7 +100,7 @@ def test_sigterm_saves_a_checkpoint_and_says_resume(tmp_path):
     assert proc.returncode == 130, err
     assert "--resume" in err and "Traceback" not in err
     assert checkpoint.finished_checkpoints(out)
-    resumed = subprocess.run([sys.executable, "-m", "train.cli", "train", "--out", str(out),
+    resumed = subprocess.run([sys.executable, "-m", "cli", "train", "--out", str(out),
                               "--resume", "--total-steps", str(100 * (max(
                                   checkpoint.finished_checkpoints(out)) + 2))],
                              cwd=ROOT, capture_output=True, text=True,

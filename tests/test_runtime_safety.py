@@ -8,10 +8,10 @@ import jax
 import numpy as np
 import pytest
 
-from gtrl_jax import inference, policy_file
+from gtrl_jax.runtime import inference, policy_file
 from train import demos
 from gtrl_jax.export import export_policy
-from gtrl_jax.robot import RobotLoop
+from gtrl_jax.runtime.robot import RobotLoop
 from test_export import random_obs, tiny
 
 CFG, NETS = tiny("got")

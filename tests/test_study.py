@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from eval.study import curves
-from train import cli
+from cli import main as cli
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

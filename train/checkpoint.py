@@ -105,7 +105,7 @@ def write_checksums(step_dir: pathlib.Path) -> None:
     """SHA-256 of every file below a finished checkpoint folder, into CHECKSUMS (atomic)."""
     import json
 
-    from gtrl_jax.policy_file import write_atomic
+    from gtrl_common.atomic import write_atomic
     sums = {str(p.relative_to(step_dir)): _digest(p) for p in sorted(step_dir.rglob("*"))
             if p.is_file() and p.name != CHECKSUMS}
     write_atomic(step_dir / CHECKSUMS, lambda f: f.write(json.dumps(sums, indent=0).encode()))

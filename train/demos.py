@@ -22,7 +22,7 @@ import pathlib
 
 import numpy as np
 
-from gtrl_jax import policy_file
+from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
 
 FORMAT = "gtrl-demos"
@@ -65,7 +65,7 @@ class Demos:
 
 
 def _atomic_save(folder: pathlib.Path, name: str, write) -> None:
-    policy_file.write_atomic(folder / name, write)
+    write_atomic(folder / name, write)
 
 
 def validate(frames, goal, action, episode_start) -> None:

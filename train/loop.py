@@ -40,6 +40,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from envs.wrappers import batched_autoreset_step
 from gtrl_jax import replay as rb
 from gtrl_jax import sac
+from gtrl_jax.compile_options import fast_compile_options
 from gtrl_common.errors import check
 from train.train_config import SWEEPABLE
 
@@ -314,13 +315,6 @@ class Program:
         return ts.replace(agent=per(ts.agent, seed_only), env_state=per(ts.env_state, seed_env),
                           replay=per(ts.replay, seed_env), stats=per(ts.stats, seed_env),
                           key=seed_only, env_steps=seed_only)
-
-
-def fast_compile_options(fast: bool) -> dict:
-    """jax.jit kwargs for quicker compiles when `fast` (gtrl_jax.compile_options: backend
-    optimisation level 0, the CPU's loop emitters; slower steps)."""
-    from gtrl_jax.compile_options import quick_compile
-    return {"compiler_options": quick_compile()} if fast else {}
 
 
 _PROGRAMS: dict = {}

@@ -8,7 +8,7 @@ of a checkpoint, its export to a policy file and its JAX twin, and imitation pol
     twin = jax_policy("runs/x")                                            # JaxPolicy
     policy, params, model_cfg, meta = load_imitation_policy("pretrain/")   # policy.npz / cil.npz
 
-Every file goes through gtrl_jax/policy_file.py; every failure is one GTRLError.
+Every file goes through gtrl_jax/runtime/policy_file.py; every failure is one GTRLError.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 from gtrl_common.errors import GTRLError
-from gtrl_jax import policy_file
+from gtrl_jax.runtime import policy_file
 from train.checkpoint import Checkpoints
 
 # ModelConfig fields that only shape the critic: a pre-trained actor may differ in them.

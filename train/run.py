@@ -45,7 +45,7 @@ def resumed_config(out, preset: str | None, train_kw: dict, env_kw: dict, model_
 
 
 def _write_json_atomic(path: pathlib.Path, obj) -> None:
-    from gtrl_jax.policy_file import write_atomic
+    from gtrl_common.atomic import write_atomic
     write_atomic(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
 
 

@@ -97,7 +97,7 @@ class Study:
     @property
     def jit_options(self) -> dict:
         """jax.jit options of the study's evaluations: the preset's fast compile (smoke)."""
-        from train.loop import fast_compile_options
+        from gtrl_jax.compile_options import fast_compile_options
         return fast_compile_options(self.base_config().fast_compile)
 
     def planner(self, env):

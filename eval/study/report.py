@@ -179,7 +179,7 @@ def _html(blocks_: list, root) -> str:
 
 def write_report(study, results: dict, meta: dict):
     """Write report.md and report.html into the study folder; returns the .md path."""
-    from gtrl_jax.policy_file import write_atomic
+    from gtrl_common.atomic import write_atomic
     b = blocks(results, meta, study.scale)
     md, page = _markdown(b), _html(b, study.out)
     write_atomic(study.out / "report.md", lambda f: f.write(md.encode()))

@@ -275,7 +275,7 @@ def complexity(study: Study) -> dict:
     import jax
 
     from gtrl_jax import complexity as cx
-    from gtrl_jax import inference
+    from gtrl_jax.runtime import inference
     from gtrl_jax.networks import make_networks
     from train.policies import export_agent
     from train.run_log import read_csv

@@ -1,4 +1,4 @@
-"""`gtrl` command line: one subcommand per module in `train/commands/`.
+"""`gtrl` command line: one subcommand per module in `cli/commands/`.
 
 Each command module defines `NAME`, `HELP`, `add_arguments(parser)` and `run(args)`, and
 imports jax/mujoco only inside `run` so that `gtrl --help` is instant. Bad input raises
@@ -12,9 +12,9 @@ import importlib
 import pkgutil
 import sys
 
-import train.commands
+import cli.commands
 from gtrl_common.errors import GTRLError
-from gtrl_jax.policy_file import PolicyFileError
+from gtrl_jax.runtime.policy_file import PolicyFileError
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -27,9 +27,9 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def _command_modules():
-    for info in sorted(pkgutil.iter_modules(train.commands.__path__), key=lambda i: i.name):
+    for info in sorted(pkgutil.iter_modules(cli.commands.__path__), key=lambda i: i.name):
         if not info.name.startswith("_"):
-            yield importlib.import_module(f"train.commands.{info.name}")
+            yield importlib.import_module(f"cli.commands.{info.name}")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -37,7 +37,7 @@ def _fresh_folder(out: pathlib.Path) -> pathlib.Path:
 
 
 def run(args) -> int:
-    from train import cli
+    from cli import main as cli
 
     out = _fresh_folder(pathlib.Path(args.out))
     out.mkdir(parents=True, exist_ok=True)

@@ -1,10 +1,10 @@
 """The exported actor's forward pass written plainly, in numpy, to be read in one sitting.
 
-    from gtrl_jax.reference_forward import act_normalized
+    from gtrl_jax.runtime.reference_forward import act_normalized
     meta, params = read("policy.npz")                 # the same file the fast runtime loads
     a = act_normalized(meta, params, image_stack, goal)   # tanh(mean) in [-1, 1]^2
 
-This is the function that gtrl_jax/inference.py computes fast (after weight_folding.py's
+This is the function that gtrl_jax/runtime/inference.py computes fast (after weight_folding.py's
 rewrites), and that the Flax modules (gtrl_jax/encoders.py, networks.py) train. It follows
 the paper: patches x_p of the stacked image (8×8 grid, row-major), the goal token
 t_0 = W_g g + b_g, tokens z_0 = [t_0; E x_p] + pos, L pre-norm blocks
@@ -23,8 +23,8 @@ import math
 import numpy as np
 
 try:
-    from gtrl_jax import policy_file
-    from gtrl_jax.weight_folding import sincos_posemb
+    from gtrl_jax.runtime import policy_file
+    from gtrl_jax.runtime.weight_folding import sincos_posemb
 except ImportError:  # pragma: no cover - the copied-files layout
     import policy_file
     from weight_folding import sincos_posemb

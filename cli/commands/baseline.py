@@ -58,7 +58,7 @@ def run(args) -> int:
     from envs.planner import DWAPlanner, PlannerConfig
     from eval import protocol
     from eval.planner_eval import evaluate_planner, planner_figure
-    from train.loop import fast_compile_options
+    from gtrl_jax.compile_options import fast_compile_options
 
     env_over = {"image_width": 16, "image_height": 12}
     env_over.update(dataclass_flags.overrides(args, EnvConfig, prefix="env."))

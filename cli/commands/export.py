@@ -6,17 +6,17 @@
 Writes (atomically) one `.npz`: the actor's encoder + head arrays under '/'-joined names and a
 `__meta__` JSON with everything the runtime needs (model, image size, frame stack, goal
 normaliser, action mapping, source checkpoint, format version). Load it with
-`gtrl_jax.inference.load` — numpy only. The file also works as `gtrl train --init`.
+`gtrl_jax.runtime.inference.load` — numpy only. The file also works as `gtrl train --init`.
 """
 from __future__ import annotations
 
 import pathlib
 
 from gtrl_common.errors import GTRLError
-from train.commands.eval import checkpoint_source
+from cli.commands.eval import checkpoint_source
 
 NAME = "export"
-HELP = "Export a trained actor to a numpy .npz that gtrl_jax.inference loads without jax"
+HELP = "Export a trained actor to a numpy .npz that gtrl_jax.runtime.inference loads without jax"
 
 
 def add_arguments(parser) -> None:

@@ -1,7 +1,7 @@
 """The policy file: one `.npz` of float32 arrays plus a `__meta__` JSON entry (numpy + stdlib).
 
 Every reader and writer of exported policies goes through this module: the robot runtime
-(`gtrl_jax.inference`), `gtrl export`, `gtrl train --init`, imitation pre-training and the
+(`gtrl_jax.runtime.inference`), `gtrl export`, `gtrl train --init`, imitation pre-training and the
 MultiModal-CIL baseline. A file holds
 
 - one float32 array per parameter under its '/'-joined Flax name
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 
 import numpy as np
@@ -218,47 +217,15 @@ def check_finite(arrays: dict, source: str = "policy file") -> None:
                                   f"commands")
 
 
-# --- writing ----------------------------------------------------------------------------
+# --- writing (the writer, gtrl_jax/export.py, stores this payload atomically) ------------
 
-def umask_mode() -> int:
-    """The mode a plain `open(path, 'w')` would give a new file (0o666 minus the umask):
-    mkstemp's 0o600 would hide a policy from a robot service running as another user."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def write_atomic(path, write, suffix: str = "") -> None:
-    """Call `write(file)` on a temp file beside `path`, fsync, chmod to the umask's mode and
-    rename over `path`: a crash never leaves half a file, and a failure leaves `path` as it was."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(path):
-        raise PolicyFileError(f"{path!r} is a folder; name a file to write")
-    if not os.path.isdir(folder):
-        raise PolicyFileError(f"output folder {folder!r} does not exist; create it first")
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write(path, arrays: dict, meta: dict) -> None:
-    """Write float32 `arrays` and `meta` as a policy file at `path` (atomic, umask mode)."""
-    check_finite(arrays, f"refusing to write {os.fspath(path)!r}")
-    payload = {k: np.asarray(v, np.float32) for k, v in arrays.items()}
-    payload[META_KEY] = np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)
-    write_atomic(path, lambda f: np.savez(f, **payload), suffix=".npz")
+def payload(arrays: dict, meta: dict) -> dict:
+    """The arrays of a policy file for `np.savez`: float32 weights and the JSON metadata."""
+    check_finite(arrays, "refusing to write a policy file")
+    out = {k: np.asarray(v, np.float32) for k, v in arrays.items()}
+    out[META_KEY] = np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)
+    return out
 
 
 __all__ = ["FORMAT", "CIL_FORMAT", "FORMAT_VERSION", "META_KEY", "IMAGE_FIELDS",
-           "PolicyFileError", "read", "model_fields", "image_shape", "policy_meta", "expected_shapes", "validate", "check_finite", "umask_mode",
-           "write_atomic", "write"]
+           "PolicyFileError", "read", "model_fields", "image_shape", "policy_meta", "expected_shapes", "validate", "check_finite", "payload"]

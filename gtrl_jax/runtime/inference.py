@@ -1,6 +1,6 @@
 """numpy-only policy runtime for the robot: load a `gtrl export` file and act.
 
-    from gtrl_jax.inference import load
+    from gtrl_jax.runtime.inference import load
     policy = load("policy.npz")
     v, omega = policy.act(image_stack, goal)       # uint8 (H, W, 3·K), float32 (2,)
     a = policy.act_normalized(image_stack, goal)   # the raw action tanh(mean) in [-1, 1]^2
@@ -17,7 +17,7 @@ float64, at load (exact algebra, listed there); `Policy` runs the Flax actor's f
 run-time shortcuts: GELU's odd half as 15 in-place passes over the (tokens × mlp_dim)
 activation (_odd_gelu_; |error| < 1e-6 for the erf GELU), and the last block computing the
 goal token's row only, since the actor reads only that token (GoT and class-token ViT;
-mean-pool ViT needs all rows). gtrl_jax/reference_forward.py is the same function written
+mean-pool ViT needs all rows). gtrl_jax/runtime/reference_forward.py is the same function written
 plainly; the tests hold the two together.
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ import os
 import numpy as np
 
 try:  # inside the package; a robot may also copy the runtime's files side by side
-    from gtrl_jax import policy_file, weight_folding
+    from gtrl_jax.runtime import policy_file, weight_folding
 except ImportError:  # pragma: no cover - the copied-files layout
     import policy_file
     import weight_folding
@@ -175,7 +175,7 @@ class Policy:
             if not low - _GOAL_TOLERANCE <= value <= high + _GOAL_TOLERANCE:
                 raise ValueError(f"goal {goal.tolist()}: {name} = {value:g} lies outside "
                                  f"[{low:g}, {high:g}]; pass the normalised goal state "
-                                 f"goal_state(pose, goal_xy) (gtrl_jax.robot), not metres "
+                                 f"goal_state(pose, goal_xy) (gtrl_jax.runtime.robot), not metres "
                                  f"or radians")
         return image, goal
 

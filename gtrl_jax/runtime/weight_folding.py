@@ -1,8 +1,8 @@
 """Fold once: an exported actor's weights multiplied out, in float64, into the arrays that the
-fast numpy runtime (gtrl_jax/inference.py) runs on. numpy + standard library only.
+fast numpy runtime (gtrl_jax/runtime/inference.py) runs on. numpy + standard library only.
 
 Every rewrite is exact algebra (the same function up to float rounding; the plain forward
-pass in gtrl_jax/reference_forward.py is the function as written, and the tests hold the two
+pass in gtrl_jax/runtime/reference_forward.py is the function as written, and the tests hold the two
 together):
 - 1/255 is folded into the first layer's weights (patch embedding / first conv);
 - every LayerNorm's scale and bias are folded into the layer after it (a trailing 1 column of
