@@ -13,10 +13,7 @@ import argparse
 import json
 import pathlib
 import platform
-import sys
 import time
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _time(run, keys) -> tuple[dict, float, float]:
@@ -59,7 +56,6 @@ def main(argv=None) -> int:
     p.add_argument("--skip", default="", help="comma list of planner,policy")
     p.add_argument("--out", default="bench/eval_schedule.json")
     args = p.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
     import jax
 
     from envs import make_env
