@@ -7,7 +7,7 @@ innermost three), then a table of the largest is printed and everything is writt
 Programs compiled eagerly, one per shape (Flax initialisers outside jit, slicing jax arrays),
 show up as many small rows from the same caller.
 
-    python bench/compile_census.py --out bench/compile_census_smoke_study.json -- \\
+    python bench/compile_census.py --out bench/compile_census_smoke_study_zen5.json -- \\
         study --scale smoke --out /tmp/census_study --no-progress
 
 Set GTRL_COMPILE_CACHE to an empty folder for a cold count: programs loaded from the

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Every GPU measurement of bench/RESULTS.md in one device call, each step capped so that a
-# slow one cannot starve the next. Everything lands in one archive, $OUT/gpu_all.tar.gz
-# (rewritten after every step, so a call cut short still returns what finished; the device
-# returns at most 8 files), plus $OUT/summary.txt.
+# Every GPU measurement of bench/RESULTS.md in one run, each step capped so that a slow one
+# cannot starve the next. Everything lands in one archive, $OUT/gpu_all.tar.gz (rewritten
+# after every step, so a run cut short still returns what finished: one file to copy back
+# from the GPU machine), plus $OUT/summary.txt.
 #
 #   bash bench/gpu_all.sh                         # on the GPU machine, from the repository root
 #   STEPS="train env" TRAIN_CAP=200 ENV_ARGS="--n-envs 4096 ..." bash bench/gpu_all.sh
@@ -39,7 +39,7 @@ cat "$STAGE/device.txt" | tee "$OUT/summary.txt"
 step() {  # step NAME SECONDS CMD...: run CMD with a time cap, log to $STAGE/NAME.{log,err}
   local name=$1 cap=$2; shift 2
   local t0=$SECONDS rc
-  # a call cut short (the session's device time running out) still returns the step so far
+  # a run cut short (a time limit of the machine) still returns the step so far
   ( while sleep 45; do pack; done ) & local packer=$!
   timeout "$cap" "$@" > "$STAGE/$name.log" 2> "$STAGE/$name.err"; rc=$?
   kill "$packer" 2> /dev/null
