@@ -69,7 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser, cls, prefix: str = "",
             continue
         tp = hints[f.name]
         default = f.default if f.default is not dataclasses.MISSING else None
-        help_ = f"{docs.get(f.name, '')} (default: {default!r})"
+        # argparse %-formats help strings ('%(default)s'): a literal % in a docstring
+        # ("office 81 %") must be doubled or --help crashes
+        help_ = f"{docs.get(f.name, '')} (default: {default!r})".replace("%", "%%")
         if tp is bool:
             group.add_argument(_flag(f.name, prefix), dest=prefix + f.name, default=None,
                                action=argparse.BooleanOptionalAction, help=help_)
