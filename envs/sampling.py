@@ -44,19 +44,19 @@ def _free_space(world: World, footprint_length: float, footprint_width: float,
     grid = occupancy_grid(world, res, inflate=turn_radius)
     reachable = largest_free_component(grid)
     if not reachable.any():
-        raise GTRLError(f"world {world.name!r} has no place where the robot (footprint "
+        raise GTRLError(f"{world.label} has no place where the robot (footprint "
                         f"{footprint_length} x {footprint_width} m, margin "
                         f"{collision_margin} m) can turn in place")
     centers, clear = grid.centers(), grid.clearance
     start_cells = centers[reachable & (clear >= 0.5 * footprint_width + start_clearance)]
     goal_cells = centers[reachable & (clear >= goal_clearance)]
     if len(goal_cells) == 0:
-        raise GTRLError(f"world {world.name!r}: no reachable point has goal_clearance "
+        raise GTRLError(f"{world.label}: no reachable point has goal_clearance "
                         f">= {goal_clearance} m; lower goal_clearance")
     fallback = _fallback_poses(world_arrays(world), start_cells, footprint_length,
                                footprint_width, start_clearance, np.random.default_rng(0))
     if len(fallback) == 0:
-        raise GTRLError(f"world {world.name!r}: no reachable start pose has a footprint "
+        raise GTRLError(f"{world.label}: no reachable start pose has a footprint "
                         f"clearance >= start_clearance = {start_clearance} m; lower it")
     _check_distance_range(world, fallback[:, :2], goal_cells, goal_min_distance, goal_max_distance)
     out = (start_cells, goal_cells, fallback, reachable, np.asarray(grid.origin, np.float32))
@@ -83,7 +83,7 @@ def _check_distance_range(world, starts, goals, lo: float, hi: float) -> None:
     ok = (d >= lo) & (d <= hi)
     if not ok.any():
         raise GTRLError(
-            f"world {world.name!r}: no start/goal pair is {lo}..{hi} m apart (distances in this "
+            f"{world.label}: no start/goal pair is {lo}..{hi} m apart (distances in this "
             f"world range {d.min():.1f}..{d.max():.1f} m); change goal_min_distance/goal_max_distance")
 
 

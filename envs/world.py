@@ -71,6 +71,14 @@ class World:
     floor_rgba: tuple[tuple[float, ...], tuple[float, ...]] = DEFAULT_FLOOR_RGBA
     floor_tile: float = 0.5
     description: str = ""
+    source: str = dataclasses.field(default="", compare=False)
+    """The file it was read from ("" if built in code), for messages: not part of what the
+    world is (equal worlds from two files share their compiled programs and caches)."""
+
+    @property
+    def label(self) -> str:
+        """How messages name the world: its file where it came from one, else its name."""
+        return f"world file {self.source}" if self.source else f"world {self.name!r}"
 
     @property
     def num_geoms(self) -> int:
@@ -191,7 +199,7 @@ def world_from_dict(obj: Any, source: str = "world") -> World:
     world = World(name=name, bounds=bounds, boxes=boxes, cylinders=cylinders,
                   floor_rgba=floor_rgba,  # type: ignore[arg-type]
                   floor_tile=_positive(obj.get("floor_tile", 0.5), source, "floor_tile"),
-                  description=description)
+                  description=description, source=str(source) if source != "world" else "")
     return validate_world(world, source)
 
 

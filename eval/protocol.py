@@ -100,12 +100,26 @@ def summarise(episodes: dict, num_seeds: int, per_seed: int, dt: float) -> list[
     return rows
 
 
+CPU_BATCH = 256
+"""Episodes per compiled call on a CPU (a queue of default_slots(256) = 64 envs each): a
+progress bar moves every batch. On an accelerator the whole set runs in one call (a wider
+batch costs little there)."""
+
+
+def batch_size(episodes: int) -> int:
+    """Episodes per call of `evaluate` for a set of `episodes` (see CPU_BATCH)."""
+    return episodes if jax.default_backend() != "cpu" else min(episodes, CPU_BATCH)
+
+
 def evaluate(env, nets, params, world: str, max_steps: int, dt: float, num_seeds: int = 20,
-             episodes: int = 50, jit_options: dict | None = None) -> dict:
-    """The protocol for one policy (`params` of one agent). Returns a JSON-ready dict."""
+             episodes: int = 50, jit_options: dict | None = None, progress=None) -> dict:
+    """The protocol for one policy (`params` of one agent). Returns a JSON-ready dict.
+    The episodes run `batch_size(...)` at a time (the same batches with or without a progress
+    bar); `progress(n)`, if given, is called with the number of episodes each batch finished."""
     keys = evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
-    out = _runner(env, nets, max_steps, jit_options)(params, keys)
-    return result(jax.tree_util.tree_map(np.asarray, out), world, num_seeds, episodes, dt)
+    run = _runner(env, nets, max_steps, jit_options)
+    out = run_in_batches(lambda k: run(params, k), keys, batch_size(keys.shape[0]), progress)
+    return result(out, world, num_seeds, episodes, dt)
 
 
 def result(out: dict, world: str, num_seeds: int, episodes: int, dt: float) -> dict:
@@ -117,16 +131,20 @@ def result(out: dict, world: str, num_seeds: int, episodes: int, dt: float) -> d
             "start_pose": out["start_pose"].tolist(), "goal_xy": out["goal_xy"].tolist()}
 
 
-def run_in_batches(run, keys, batch: int) -> dict:
+def run_in_batches(run, keys, batch: int, progress=None) -> dict:
     """Per-episode numpy results of `run((B, 2) keys)` over (N, 2) keys, `batch` episodes a
     call (episode axis first). The last call is padded with the first key, so one compilation
-    serves all; the result is trimmed back to N."""
+    serves all; the result is trimmed back to N. `progress(n)`: called after each call with
+    the number of real (not padding) episodes it ran."""
     n = keys.shape[0]
     batch = max(1, min(batch, n))
     pad = -n % batch
     keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, axis=0)]) if pad else keys
-    parts = [jax.tree_util.tree_map(np.asarray, run(keys[i:i + batch]))
-             for i in range(0, keys.shape[0], batch)]
+    parts = []
+    for i in range(0, keys.shape[0], batch):
+        parts.append(jax.tree_util.tree_map(np.asarray, run(keys[i:i + batch])))
+        if progress is not None:
+            progress(min(batch, n - i))
     return {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
 
 
@@ -141,15 +159,24 @@ def aggregate(rows: list[dict]) -> dict:
     return out
 
 
+NO_VALUE = "–"
+"""What a table shows for a statistic that has no value (NaN)."""
+
+
 def format_table(results: list[dict], labels: list[str]) -> str:
     """Plain-text table: one block per policy (per-seed rows, then mean and std over seeds)."""
     keys = RATES + ("return", "path_length", "time_s")
     head = f"{'seed':>6} {'success':>8} {'collision':>9} {'timeout':>8} {'return':>9} " \
            f"{'path m':>7} {'time s':>7}"
 
+    def num(v, width: int, digits: int) -> str:
+        # NaN (no successful episode: no path length or time) reads as a dash, not "nan"
+        return f"{v:>{width}.{digits}f}" if math.isfinite(v) else f"{NO_VALUE:>{width}}"
+
     def line(name, v):
-        return (f"{name:>6} {v['success']:>8.2f} {v['collision']:>9.2f} {v['timeout']:>8.2f} "
-                f"{v['return']:>9.1f} {v['path_length']:>7.2f} {v['time_s']:>7.1f}")
+        return (f"{name:>6} {num(v['success'], 8, 2)} {num(v['collision'], 9, 2)} "
+                f"{num(v['timeout'], 8, 2)} {num(v['return'], 9, 1)} "
+                f"{num(v['path_length'], 7, 2)} {num(v['time_s'], 7, 1)}")
 
     lines = []
     for label, res in zip(labels, results):

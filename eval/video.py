@@ -144,16 +144,13 @@ def episode_frames(run_dir, world: str | None = None, episodes: int = 4, agent: 
     return draw_episodes(env.world, recorded, cfg.model.grid, cfg.env.dt, progress)
 
 
-def write_video(frames: list[np.ndarray], path, fps: float = 5.0) -> pathlib.Path:
-    """Write frames as a GIF or MP4 (by the suffix), atomically: a temp file, then rename."""
-    import imageio.v3 as iio
-
+def check_video_path(path) -> pathlib.Path:
+    """GTRLError unless a video can be written at `path`: a .gif or .mp4 name in an existing
+    folder, and for .mp4 the imageio-ffmpeg package. Cheap: callers check before rendering."""
     path = pathlib.Path(path)
     suffix = path.suffix.lower()
     if suffix not in (".gif", ".mp4"):
         raise GTRLError(f"video file must end in .gif or .mp4, got {path.name!r}")
-    if not frames:
-        raise GTRLError("no frames to write")
     if not path.parent.is_dir():
         raise GTRLError(f"output folder {path.parent} does not exist; create it first")
     if suffix == ".mp4":
@@ -162,6 +159,17 @@ def write_video(frames: list[np.ndarray], path, fps: float = 5.0) -> pathlib.Pat
         except ImportError:
             raise GTRLError("writing .mp4 needs the imageio-ffmpeg package (pip install "
                             "'gtrl-jax[video]'); or write a .gif") from None
+    return path
+
+
+def write_video(frames: list[np.ndarray], path, fps: float = 5.0) -> pathlib.Path:
+    """Write frames as a GIF or MP4 (by the suffix), atomically: a temp file, then rename."""
+    import imageio.v3 as iio
+
+    path = check_video_path(path)
+    suffix = path.suffix.lower()
+    if not frames:
+        raise GTRLError("no frames to write")
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
     try:
         if suffix == ".gif":

@@ -24,6 +24,7 @@ import numpy as np
 
 from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
+from gtrl_common.folders import check_new_folder
 
 FORMAT = "gtrl-demos"
 FORMAT_VERSION = 1
@@ -92,8 +93,7 @@ def save(folder, frames, goal, action, episode_start, manifest: dict) -> pathlib
     frames, goal = np.asarray(frames), np.asarray(goal, np.float32)
     action, episode_start = np.asarray(action, np.float32), np.asarray(episode_start, np.int64)
     validate(frames, goal, action, episode_start)
-    if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
-        raise GTRLError(f"{folder} already exists and is not empty; choose a new folder")
+    check_new_folder(folder, str(folder))
     folder.mkdir(parents=True, exist_ok=True)
     for name, arr in zip(ARRAYS, (frames, goal, action, episode_start)):
         _atomic_save(folder, f"{name}.npy", lambda f, a=arr: np.save(f, a, allow_pickle=False))

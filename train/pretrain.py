@@ -28,6 +28,7 @@ import numpy as np
 from gtrl_common import dataclass_flags
 from gtrl_common.errors import check
 from gtrl_common.errors import GTRLError
+from gtrl_common.folders import check_new_folder
 from gtrl_jax.model_config import ModelConfig
 
 KINDS = ("got", "vit", "convnet", "cil")
@@ -133,8 +134,7 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     if kind not in KINDS:
         raise GTRLError(f"the policy kind must be one of {list(KINDS)}, got {kind!r}")
     out = pathlib.Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise GTRLError(f"output folder {out} already exists and is not empty; choose a new one")
+    check_new_folder(out, f"output folder {out}")
     env_cfg = env_config_of(demos)
     train_idx, val_idx = demos_io.split_episodes(demos, cfg.val_fraction, cfg.seed)
     bs = min(cfg.batch_size, len(train_idx))

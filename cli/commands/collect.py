@@ -45,9 +45,8 @@ def run(args) -> int:
     from train import demos
 
     import pathlib
-    out = pathlib.Path(args.out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise GTRLError(f"--out {out} already exists and is not empty; choose a new folder")
+    from gtrl_common.folders import check_new_folder
+    out = check_new_folder(args.out, f"--out {args.out}")
     if args.episodes < 1 or args.batch < 1 or not args.noise >= 0:
         raise GTRLError(f"--episodes and --batch must be >= 1 and --noise >= 0, got "
                         f"{args.episodes}, {args.batch}, {args.noise}")

@@ -68,16 +68,19 @@ def run(args) -> int:
     config = dataclass_flags.replace(EnvConfig(), **fields)
     from envs.views import render_grid, walk_grid
     if args.walk is not None:
-        image, _ = walk_grid(args.world, config, args.count, args.seed, args.cols, args.scale,
-                             args.walk)
+        image, poses = walk_grid(args.world, config, args.count, args.seed, args.cols,
+                                 args.scale, args.walk)
     else:
-        image, _ = render_grid(args.world, config, args.count, args.seed, args.cols, args.scale,
-                               args.map, same_pose=args.same_pose)
+        image, poses = render_grid(args.world, config, args.count, args.seed, args.cols,
+                                   args.scale, args.map, same_pose=args.same_pose)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     image.save(out)
-    print(f"wrote {out} ({args.count} frames of {config.image_width}x{config.image_height}, "
+    drawn = len(poses)          # a walk's episode may end before its last frame
+    ended = (f"; the episode ended before step {drawn * args.walk}, so {drawn} of the "
+             f"{args.count} asked for" if drawn < args.count else "")
+    print(f"wrote {out} ({drawn} frames of {config.image_width}x{config.image_height}, "
           f"world {args.world}, raycaster {config.raycaster}"
-          + (f", {args.randomize} randomisation" if args.randomize else "") + ")")
+          + (f", {args.randomize} randomisation" if args.randomize else "") + ended + ")")
     return 0
 

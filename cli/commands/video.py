@@ -28,7 +28,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from eval.video import episode_frames, write_video
+    from eval.video import check_video_path, episode_frames, write_video
 
     out = pathlib.Path(args.out)
     if out.suffix.lower() not in (".gif", ".mp4"):
@@ -37,6 +37,10 @@ def run(args) -> int:
         raise GTRLError("--episodes must be >= 1 and --fps > 0")
     if not pathlib.Path(args.run).is_dir():
         raise GTRLError(f"--run {args.run} is not a folder")
+    try:                    # before the episodes are run and drawn, not after
+        check_video_path(out)
+    except GTRLError as e:
+        raise GTRLError(f"--out {out}: {e}") from None
     frames = episode_frames(args.run, args.world, args.episodes, args.agent)
     write_video(frames, out, args.fps)
     print(f"gtrl video: wrote {out} ({len(frames)} frames, {args.episodes} episode(s))")

@@ -52,6 +52,10 @@ def read(path, formats: tuple[str, ...] = (FORMAT,)) -> tuple[dict, dict]:
     if os.path.getsize(path) == 0:
         raise PolicyFileError(f"policy file {path!r} is empty (0 bytes): an interrupted copy? "
                               f"export it again")
+    if not zipfile.is_zipfile(path):     # numpy would try it as a pickle and say allow_pickle
+        raise PolicyFileError(f"{path!r} is not a policy file: a policy file is a .npz (zip) "
+                              f"archive written by `gtrl export`, and this file is not one "
+                              f"(another kind of file, or damaged)")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
