@@ -134,10 +134,10 @@ def test_eval_refuses_a_file_of_random_bytes(tmp_path, capsys):
     bad.write_bytes(bytes(range(256)) * 8)
     assert cli.main(["eval", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "is not a policy file" in err
+    assert len(err.splitlines()) == 1 and "is not a gtrl policy file" in err
     assert "pickle" not in err
     from gtrl_jax.runtime import inference        # the robot's loader says the same
-    with pytest.raises(ValueError, match="is not a policy file") as info:
+    with pytest.raises(ValueError, match="is not a gtrl policy file") as info:
         inference.load(bad)
     assert "pickle" not in str(info.value)
 
@@ -179,10 +179,14 @@ def test_eval_of_an_exported_policy_file_equals_its_run_folder(smoke_run_dir, tm
         assert read[0][key] == ran[0][key], key
     # the same table, under the file's label
     assert file_out.out.splitlines()[1:6] == run_out.out.splitlines()[1:6]
-    # a run folder is a source too, and the default JSON lands beside the policy file
-    assert cli.main(["eval", str(policy), "--preset", "smoke", "--eval-seeds", "1",
-                     "--episodes", "1", "--no-progress"]) == 0
-    assert (tmp_path / "policy_eval_open_room.json").is_file()
+    # the default JSON lands beside the policy file; a run folder is a source too
+    same = ["--eval-seeds", "3", "--episodes", "4", "--no-progress"]    # (compiled already)
+    assert cli.main(["eval", str(policy), "--preset", "smoke", *same]) == 0
+    assert json.loads((tmp_path / "policy_eval_open_room.json").read_text())["agents"][0][
+        "per_seed"] == ran[0]["per_seed"]
+    assert cli.main(["eval", str(run_dir), "--agents", "1", "--json", str(tmp_path / "p.json"),
+                     *same]) == 0
+    assert json.loads((tmp_path / "p.json").read_text())["agents"] == ran
     # a preset whose camera differs from the file's is another policy's env
     assert cli.main(["eval", str(policy), "--preset", "demo", "--no-progress"]) == 2
     assert "reads other images" in capsys.readouterr().err

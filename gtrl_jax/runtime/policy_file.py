@@ -53,7 +53,7 @@ def read(path, formats: tuple[str, ...] = (FORMAT,)) -> tuple[dict, dict]:
         raise PolicyFileError(f"policy file {path!r} is empty (0 bytes): an interrupted copy? "
                               f"export it again")
     if not zipfile.is_zipfile(path):     # numpy would try it as a pickle and say allow_pickle
-        raise PolicyFileError(f"{path!r} is not a policy file: a policy file is a .npz (zip) "
+        raise PolicyFileError(f"{path!r} is not a gtrl policy file: one is a .npz (zip) "
                               f"archive written by `gtrl export`, and this file is not one "
                               f"(another kind of file, or damaged)")
     try:
