@@ -6,6 +6,7 @@ so that neither imports the other.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -47,4 +48,6 @@ def load_world(spec: "str | os.PathLike | World") -> World:
         raise GTRLError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
     except OSError as e:
         raise GTRLError(f"{path}: cannot read the world file ({e.strerror})") from None
-    return world_from_dict(obj, str(path))
+    world = world_from_dict(obj, str(path))
+    # messages name a built-in world by its name, a user's world by its file
+    return dataclasses.replace(world, source="") if text in BUILTIN_WORLDS else world

@@ -106,8 +106,11 @@ def policy_file_env(meta: dict, base, same_images: bool = False, source: str = "
     from gtrl_common import dataclass_flags
     from gtrl_jax.runtime import policy_file
 
-    fields = {name: type(getattr(base, name))(meta[key])
-              for name, key in POLICY_ENV_FIELDS.items() if meta.get(key) is not None}
+    try:
+        fields = {name: type(getattr(base, name))(meta[key])
+                  for name, key in POLICY_ENV_FIELDS.items() if meta.get(key) is not None}
+    except (TypeError, ValueError) as e:
+        raise GTRLError(f"{source}: malformed metadata ({e}); export it again") from None
     clash = [f"{k} {fields[k]} vs {getattr(base, k)}" for k in policy_file.IMAGE_FIELDS
              if k in fields and fields[k] != getattr(base, k)]
     if same_images and clash:
