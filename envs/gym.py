@@ -9,16 +9,25 @@ imports it. Two classes, both registered on import (`gymnasium.make` / `gymnasiu
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
     from envs.gym import NavGymEnv, NavVectorEnv
-    env = NavGymEnv("open_room", max_steps=100)     # any EnvConfig field as a keyword
+    env = NavGymEnv("open_room", max_episode_steps=100)   # any EnvConfig field as a keyword too
     obs, info = env.reset(options={"pose": (0.0, 0.0, 0.0), "goal": (2.0, 1.0)})  # fixed episode
     venv = NavVectorEnv(64, "lab")                  # or gymnasium.make_vec("GTRL/Nav-v0", num_envs=64)
 
 Semantics (both classes):
 - action in [-1, 1]^2: v = (a0 + 1) / 2 * v_max (so a0 = -1 stands still), omega = a1 * omega_max;
   actions outside the box are clipped by the env.
-- terminated = goal reached (info["success"]) or collision (info["collision"]); truncated =
-  time-out after max_steps (never both: the env only times out a step that neither succeeded
-  nor collided). Bootstrap through `truncated`, not through `terminated`.
+- terminated = goal reached (info["success"], also as info["is_success"], the key SB3's logger
+  and EvalCallback read) or collision (info["collision"]); truncated = time-out after
+  max_episode_steps (never both: the env only times out a step that neither succeeded nor
+  collided). Bootstrap through `truncated`, not through `terminated`.
+- One episode-length setting, `max_episode_steps` (default EnvConfig.max_steps = 200, which the
+  spec registers): `gymnasium.make(ENV_ID, max_episode_steps=50)` -- there gymnasium's TimeLimit
+  ends the episodes and the env sets no limit of its own, so the limit is never stacked --
+  `gymnasium.make_vec(ENV_ID, num_envs=8, max_episode_steps=50)`, `NavGymEnv(max_episode_steps=50)`
+  and `NavVectorEnv(8, max_episode_steps=50)` (in the last two the env's own time-out; the
+  EnvConfig field `max_steps` is the same setting, and the two must agree where both are given).
+  gymnasium.make/make_vec refuse `max_steps` (and a config with a non-default one): it would
+  disagree with the spec's TimeLimit.
 - Seeding follows Gymnasium: `reset(seed=s)` re-seeds `np_random`, from which the jax PRNG key
   of the episode (start, goal, pixel noise of every frame) is drawn, so the same seed replays
   the same episode for the same actions.
@@ -34,25 +43,34 @@ one set of jitted reset/step functions, so N NavGymEnv copies (SB3's DummyVecEnv
 SyncVectorEnv) compile once, not N times. Prefer NavVectorEnv for many envs: one jitted vmap
 step instead of N Python-level steps.
 
-Stable-Baselines3 / SBX (not a dependency of this project):
+Stable-Baselines3 (the `sb3` extra; examples/sb3_sac.py): envs.sb3.NavSB3VecEnv is an SB3
+VecEnv around NavVectorEnv (one jitted step for all envs); gymnasium.make / make_vec_env with
+NavGymEnv works too (one Python-level step per env):
 
     from stable_baselines3 import SAC
-    from stable_baselines3.common.env_util import make_vec_env
-    from envs.gym import NavGymEnv
-    venv = make_vec_env(lambda: NavGymEnv("open_room", image_width=64, image_height=48), n_envs=4)
+    from stable_baselines3.common.vec_env import VecMonitor
+    from envs.sb3 import NavSB3VecEnv
+    venv = VecMonitor(NavSB3VecEnv(4, "open_room", image_width=64, image_height=48))
     model = SAC("MultiInputPolicy", venv, buffer_size=20_000, verbose=1)   # Dict obs -> MultiInputPolicy
     model.learn(100_000)
 
 The "image" entry is a uint8 Box(0, 255) of shape (H, W, C*K), frames stacked newest last, so
 SB3 treats it as an image (its CombinedExtractor puts a NatureCNN on it, over all K frames).
-SB3 guesses the channel axis from the smallest dimension: keep H and W larger than C*K (12 for
-4 RGB frames) or it takes the image for channel-first; NatureCNN also needs H, W >= 36. The
-replay buffer stores obs and next_obs: 20 k transitions of 64x48x12 are about 1.5 GB.
+NatureCNN needs H, W >= 36 (smaller cameras fail in SB3 with "Kernel size can't be greater
+than actual input size"), and SB3 guesses the channel axis from the smallest dimension, so H
+and W must exceed C*K (12 for 4 RGB frames). Where SB3 is imported, a camera that breaks
+either rule gets one SmallImageWarning (`warnings.filterwarnings("ignore",
+category=SmallImageWarning)` once a custom extractor handles it); the fixes: a camera of at
+least 36 px a side (64x48 trains well), or `policy_kwargs=dict(features_extractor_class=
+envs.sb3.SmallImageExtractor)`. The replay buffer stores obs and next_obs: 20 k transitions of
+64x48x12 are about 1.5 GB.
 """
 from __future__ import annotations
 
 import collections
 import functools
+import sys
+import warnings
 
 import gymnasium
 import jax
@@ -66,9 +84,22 @@ from gymnasium.vector.utils import batch_space
 
 from envs import EnvConfig, NavEnv, State, World, footprint_clearance, make_env
 from envs.wrappers import batched_autoreset_step
+from gtrl_common.errors import GTRLError
 
 ENV_ID = "GTRL/Nav-v0"
 _OPTION_KEYS = ("pose", "goal")
+# EnvConfig.max_steps under gymnasium.make, whose TimeLimit ends the episodes: the env's int32
+# step counter never reaches it, so the env adds no limit of its own
+_NO_LIMIT = 2 ** 31 - 1
+# SB3's NatureCNN (8x8 stride 4, 4x4 stride 2, 3x3 stride 1 convolutions) needs 36 px a side
+NATURE_CNN_MIN_SIDE = 36
+
+
+class SmallImageWarning(UserWarning):
+    """The camera is too small (or too narrow against its channels) for SB3's default image extractor."""
+
+
+_WARNED_SHAPES: set[tuple[int, int, int]] = set()
 
 
 # ----------------------------------------------------------------------------- shared pieces
@@ -117,6 +148,55 @@ def _spaces(cfg: EnvConfig) -> tuple[spaces.Dict, spaces.Box]:
 def _metadata(cls_metadata: dict, cfg: EnvConfig) -> dict:
     """The class metadata with render_fps = 1 / dt of this config."""
     return {**cls_metadata, "render_fps": max(1, round(1.0 / cfg.dt))}
+
+
+def _episode_overrides(overrides: dict, max_episode_steps: int | None) -> dict:
+    """overrides with max_steps = max_episode_steps (one setting under two names; they must agree)."""
+    if max_episode_steps is None:
+        return overrides
+    if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) \
+            or max_episode_steps < 1:
+        raise GTRLError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
+    if "max_steps" in overrides and overrides["max_steps"] != max_episode_steps:
+        raise GTRLError(f"max_steps={overrides['max_steps']!r} and max_episode_steps={max_episode_steps!r} "
+                        "are the same setting, the episode length (gymnasium.make_vec passes the registered "
+                        f"max_episode_steps unless given one): pass only max_episode_steps={overrides['max_steps']!r}")
+    return {**overrides, "max_steps": int(max_episode_steps)}
+
+
+def sb3_image_problems(cfg: EnvConfig) -> list[str]:
+    """Why SB3's default extractor cannot take this camera's image ([] when it can)."""
+    h, w, c = cfg.image_height, cfg.image_width, cfg.channels * cfg.frames
+    problems = []
+    if min(h, w) < NATURE_CNN_MIN_SIDE:
+        problems.append(f"its NatureCNN needs image_width and image_height >= {NATURE_CNN_MIN_SIDE} "
+                        f"(it fails with \"Kernel size can't be greater than actual input size\")")
+    if h <= min(w, c):
+        problems.append(f"it guesses the channel axis from the smallest dimension and takes an image of "
+                        f"height {h} <= {c} channels (channels x frames) for channel-first")
+    return problems
+
+
+def warn_small_image(cfg: EnvConfig, stacklevel: int = 3) -> None:
+    """One SmallImageWarning per camera shape and process if SB3's default extractor can't take it."""
+    shape = (cfg.image_height, cfg.image_width, cfg.channels * cfg.frames)
+    problems = sb3_image_problems(cfg)
+    if not problems or shape in _WARNED_SHAPES:
+        return
+    _WARNED_SHAPES.add(shape)
+    warnings.warn(
+        f"camera {cfg.image_width}x{cfg.image_height} ({shape[2]} channels): Stable-Baselines3's default "
+        f"image extractor (CombinedExtractor of 'MultiInputPolicy') cannot take it: {'; '.join(problems)}. "
+        f"Use a camera of at least {NATURE_CNN_MIN_SIDE} px a side wider than the channels (e.g. "
+        "image_width=64, image_height=48), or policy_kwargs=dict(features_extractor_class="
+        "envs.sb3.SmallImageExtractor) (filter SmallImageWarning then)",
+        SmallImageWarning, stacklevel=stacklevel)
+
+
+def _maybe_warn_for_sb3(cfg: EnvConfig) -> None:
+    """warn_small_image, where SB3 is imported (the only library whose default extractor has the limit)."""
+    if "stable_baselines3" in sys.modules:
+        warn_small_image(cfg, stacklevel=4)
 
 
 @jax.jit
@@ -209,20 +289,24 @@ def _check_actions(action, shape: tuple[int, ...]) -> jax.Array:
 class NavGymEnv(gymnasium.Env):
     """One NavEnv behind Gymnasium's Env API (see the module docstring).
 
-    `NavGymEnv(world="lab", config=None, render_mode=None, seed=None, **env_overrides)`:
-    world = name/path/World; env_overrides = EnvConfig fields; `seed` seeds np_random and the
-    action space so that even the first unseeded reset() is reproducible. Attributes: `env`
-    (the NavEnv), `state` (the current jax State, None before reset)."""
+    `NavGymEnv(world="lab", config=None, render_mode=None, seed=None, max_episode_steps=None,
+    **env_overrides)`: world = name/path/World; env_overrides = EnvConfig fields;
+    max_episode_steps = the episode length (= EnvConfig.max_steps; None: the config's); `seed`
+    seeds np_random and the action space so that even the first unseeded reset() is
+    reproducible. Attributes: `env` (the NavEnv), `state` (the current jax State, None before
+    reset)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
 
     def __init__(self, world: "str | World" = "lab", config: EnvConfig | None = None,
-                 render_mode: str | None = None, seed: int | None = None, **env_overrides):
+                 render_mode: str | None = None, seed: int | None = None,
+                 max_episode_steps: int | None = None, **env_overrides):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                              f"got {render_mode!r}")
-        self._fns = _compiled(world, config, env_overrides)
+        self._fns = _compiled(world, config, _episode_overrides(env_overrides, max_episode_steps))
         self.env: NavEnv = self._fns.env
+        _maybe_warn_for_sb3(self.env.config)
         self.metadata = _metadata(type(self).metadata, self.env.config)
         self.render_mode = render_mode
         self.observation_space, self.action_space = _spaces(self.env.config)
@@ -263,7 +347,7 @@ class NavGymEnv(gymnasium.Env):
                                                           "collision", "truncation")}})
         info = {"pose": np.array(h["pose"], np.float32), "goal_xy": np.array(h["goal_xy"], np.float32),
                 "steps": int(h["steps"]), "success": bool(h["success"] > 0),
-                "collision": bool(h["collision"] > 0),
+                "is_success": bool(h["success"] > 0), "collision": bool(h["collision"] > 0),
                 **{k: float(v) for k, v in h["metrics"].items()}}   # distance, clearance, r_*
         return _host_obs(h["obs"]), info, h
 
@@ -306,8 +390,9 @@ class NavVectorEnv(VectorEnv):
     """num_envs NavEnvs in one jitted vmap with AutoReset (see the module docstring).
 
     `NavVectorEnv(num_envs, world="lab", config=None, render_mode=None, seed=None,
-    final_obs=True, **env_overrides)`. final_obs=False skips rendering the ended episodes'
-    last observations (info then has "final_info" but no "final_obs"). Seeding matches
+    final_obs=True, max_episode_steps=None, **env_overrides)`. final_obs=False skips rendering
+    the ended episodes' last observations (info then has "final_info" but no "final_obs");
+    max_episode_steps as in NavGymEnv (gymnasium.make_vec passes the spec's). Seeding matches
     gymnasium's SyncVectorEnv: reset(seed=s) gives env i the episode NavGymEnv.reset(seed=s + i)
     gives (a list of seeds is taken as is); later episodes come from each env's jax key."""
 
@@ -315,14 +400,15 @@ class NavVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int, world: "str | World" = "lab", config: EnvConfig | None = None,
                  render_mode: str | None = None, seed: int | None = None, final_obs: bool = True,
-                 **env_overrides):
+                 max_episode_steps: int | None = None, **env_overrides):
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                              f"got {render_mode!r}")
-        self._fns = _compiled(world, config, env_overrides)
+        self._fns = _compiled(world, config, _episode_overrides(env_overrides, max_episode_steps))
         self.env: NavEnv = self._fns.env
+        _maybe_warn_for_sb3(self.env.config)
         self.num_envs, self.render_mode, self.final_obs = num_envs, render_mode, bool(final_obs)
         self.metadata = _metadata(type(self).metadata, self.env.config)
         self.single_observation_space, self.single_action_space = _spaces(self.env.config)
@@ -386,7 +472,8 @@ class NavVectorEnv(VectorEnv):
         """Batched info with Gymnasium's "_key" masks (every env reports every key)."""
         info = {"pose": np.array(pose, np.float32), "goal_xy": np.array(goal_xy, np.float32),
                 "steps": np.array(steps, np.int32), "distance": np.array(distance, np.float32),
-                "success": np.array(success, bool), "collision": np.array(collision, bool),
+                "success": np.array(success, bool), "is_success": np.array(success, bool),
+                "collision": np.array(collision, bool),
                 **{k: np.array(v, np.float32) for k, v in terms.items()}}
         for k in list(info):
             info[f"_{k}"] = np.ones(self.num_envs, bool)
@@ -396,7 +483,7 @@ class NavVectorEnv(VectorEnv):
         """info["final_info"] (and "final_obs", rendered on device) for the envs that just finished."""
         m = h["metrics"]
         final = {"pose": h["final_pose"], "goal_xy": h["final_goal_xy"], "steps": h["final_steps"],
-                 "success": h["success"], "collision": h["collision"], **m}
+                 "success": h["success"], "is_success": h["success"], "collision": h["collision"], **m}
         final_info = {}
         for k, v in final.items():
             v = np.array(v)
@@ -420,13 +507,36 @@ class NavVectorEnv(VectorEnv):
         self.state = None
 
 
+def _make_under_time_limit(**kwargs) -> NavGymEnv:
+    """gymnasium.make's entry point: a NavGymEnv without a limit of its own, because make wraps it
+    in TimeLimit(max_episode_steps) (the spec's, or make's argument), the one episode length."""
+    if "max_steps" in kwargs or "max_episode_steps" in kwargs:
+        name = "max_steps" if "max_steps" in kwargs else "max_episode_steps"
+        raise GTRLError(f"gymnasium.make({ENV_ID!r}, {name}={kwargs[name]!r}): the episode length is "
+                        f"gymnasium.make's own max_episode_steps argument (its TimeLimit), pass "
+                        f"max_episode_steps={kwargs[name]!r} to make itself")
+    config = kwargs.get("config")
+    if config is not None and config.max_steps != EnvConfig.max_steps:
+        raise GTRLError(f"gymnasium.make({ENV_ID!r}, config=...) with config.max_steps={config.max_steps}: "
+                        f"the episode length is make's max_episode_steps argument (its TimeLimit); pass "
+                        f"max_episode_steps={config.max_steps} and a config with the default max_steps "
+                        f"({EnvConfig.max_steps}), or build NavGymEnv(config=...) directly")
+    return NavGymEnv(**kwargs, max_steps=_NO_LIMIT)
+
+
+# gymnasium.make reads render modes from the entry point's metadata
+_make_under_time_limit.metadata = NavGymEnv.metadata
+
+
 def _register() -> None:
-    """Register GTRL/Nav-v0 (single and vector entry points) once per process."""
+    """Register GTRL/Nav-v0 (single and vector entry points, episode length) once per process."""
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="envs.gym:NavGymEnv",
-                           vector_entry_point="envs.gym:NavVectorEnv")
+        gymnasium.register(id=ENV_ID, entry_point="envs.gym:_make_under_time_limit",
+                           vector_entry_point="envs.gym:NavVectorEnv",
+                           max_episode_steps=EnvConfig.max_steps)
 
 
 _register()
 
-__all__ = ["ENV_ID", "NavGymEnv", "NavVectorEnv"]
+__all__ = ["ENV_ID", "NATURE_CNN_MIN_SIDE", "NavGymEnv", "NavVectorEnv", "SmallImageWarning",
+           "sb3_image_problems", "warn_small_image"]
