@@ -157,10 +157,11 @@ def _episode_overrides(overrides: dict, max_episode_steps: int | None) -> dict:
     if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) \
             or max_episode_steps < 1:
         raise GTRLError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
-    if "max_steps" in overrides and overrides["max_steps"] != max_episode_steps:
-        raise GTRLError(f"max_steps={overrides['max_steps']!r} and max_episode_steps={max_episode_steps!r} "
-                        "are the same setting, the episode length (gymnasium.make_vec passes the registered "
-                        f"max_episode_steps unless given one): pass only max_episode_steps={overrides['max_steps']!r}")
+    steps = overrides.get("max_steps", max_episode_steps)
+    if steps != max_episode_steps:
+        raise GTRLError(f"max_steps={steps!r} and max_episode_steps={max_episode_steps!r} are the same "
+                        "setting, the episode length (gymnasium.make_vec passes the registered "
+                        f"max_episode_steps unless given one): pass only max_episode_steps={steps!r}")
     return {**overrides, "max_steps": int(max_episode_steps)}
 
 
@@ -177,7 +178,19 @@ def sb3_image_problems(cfg: EnvConfig) -> list[str]:
     return problems
 
 
-def warn_small_image(cfg: EnvConfig, stacklevel: int = 3) -> None:
+def _user_stacklevel() -> int:
+    """warnings.warn's stacklevel of the first caller outside this adapter, gymnasium and SB3
+    (gymnasium.make, SB3's make_vec_env), so that the warning names the user's line."""
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_globals.get("__name__", "").split(".")[0] in _LIBRARIES:
+        frame, level = frame.f_back, level + 1
+    return level
+
+
+_LIBRARIES = {"envs", "gymnasium", "stable_baselines3"}
+
+
+def warn_small_image(cfg: EnvConfig) -> None:
     """One SmallImageWarning per camera shape and process if SB3's default extractor can't take it."""
     shape = (cfg.image_height, cfg.image_width, cfg.channels * cfg.frames)
     problems = sb3_image_problems(cfg)
@@ -190,13 +203,13 @@ def warn_small_image(cfg: EnvConfig, stacklevel: int = 3) -> None:
         f"Use a camera of at least {NATURE_CNN_MIN_SIDE} px a side wider than the channels (e.g. "
         "image_width=64, image_height=48), or policy_kwargs=dict(features_extractor_class="
         "envs.sb3.SmallImageExtractor) (filter SmallImageWarning then)",
-        SmallImageWarning, stacklevel=stacklevel)
+        SmallImageWarning, stacklevel=_user_stacklevel())
 
 
 def _maybe_warn_for_sb3(cfg: EnvConfig) -> None:
     """warn_small_image, where SB3 is imported (the only library whose default extractor has the limit)."""
     if "stable_baselines3" in sys.modules:
-        warn_small_image(cfg, stacklevel=4)
+        warn_small_image(cfg)
 
 
 @jax.jit

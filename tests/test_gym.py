@@ -1,6 +1,8 @@
 """envs.gym: the Gymnasium Env / VectorEnv adapters (check_env, seeding, flags, render, autoreset)."""
 from __future__ import annotations
 
+import sys
+import types
 import warnings
 
 import numpy as np
@@ -13,7 +15,10 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 from gymnasium.wrappers.vector import RecordEpisodeStatistics  # noqa: E402
 
-from envs.gym import ENV_ID, NavGymEnv, NavVectorEnv, _newest_frame  # noqa: E402
+import envs.gym as gym_adapter  # noqa: E402
+from envs import EnvConfig  # noqa: E402
+from envs.gym import ENV_ID, NavGymEnv, NavVectorEnv, SmallImageWarning, _newest_frame  # noqa: E402
+from gtrl_common.errors import GTRLError  # noqa: E402
 
 pytestmark = pytest.mark.slow   # end-to-end: `pytest -m "not slow"` skips it
 
@@ -24,6 +29,7 @@ KW = dict(world="open_room", image_width=16, image_height=12, max_steps=20, phys
 STAND, FORWARD, TURN = np.array([-1.0, 0.0], np.float32), np.array([1.0, 0.0], np.float32), \
     np.array([-1.0, 0.5], np.float32)   # v = 0; full speed ahead; turn in place (v = 0)
 N = 4
+NO_LIMIT = {k: v for k, v in KW.items() if k != "max_steps"}   # for gymnasium.make / make_vec
 
 
 @pytest.fixture(scope="module")
@@ -51,12 +57,14 @@ def rollout(env, actions, **reset_kwargs):
 def test_check_env_passes_without_warnings(env):
     # through gymnasium.make so the env has a spec: check_env then also re-creates it with every
     # declared render mode and checks close(); the compiled functions are shared, so that is cheap
-    made = gymnasium.make(ENV_ID, render_mode="rgb_array", **KW)
+    made = gymnasium.make(ENV_ID, render_mode="rgb_array", max_episode_steps=KW["max_steps"], **NO_LIMIT)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(made.unwrapped)
     assert [str(w.message) for w in caught] == []
-    assert made.unwrapped._fns is env._fns          # one compilation per (world, config)
+    # one compilation per (world, config)
+    assert gymnasium.make(ENV_ID, **NO_LIMIT).unwrapped._fns is made.unwrapped._fns
+    assert NavGymEnv(max_episode_steps=KW["max_steps"], **NO_LIMIT)._fns is env._fns
     assert env.metadata["render_fps"] == 5 and env.metadata["render_modes"] == ["rgb_array"]
     assert env.action_space == gymnasium.spaces.Box(-1, 1, (2,), np.float32)
     image, goal = env.observation_space["image"], env.observation_space["goal"]
@@ -117,6 +125,8 @@ def test_reaching_the_goal_terminates_with_success(env):
     np.testing.assert_allclose(infos[0]["goal_xy"], [0.8, 0], atol=1e-6)
     assert term[-1] and not trunc[-1] and len(rew) <= 3
     assert infos[-1]["success"] and not infos[-1]["collision"] and rew[-1] > 100
+    # SB3's logger and EvalCallback read the outcome from "is_success"
+    assert [i["is_success"] for i in infos] == [i["success"] for i in infos] == [False] * (len(rew)) + [True]
 
 
 def test_collision_terminates(env):
@@ -187,7 +197,7 @@ def test_vector_spaces_and_outputs(venv):
     frames = venv.render()
     assert len(frames) == N and all(f.shape == (12, 16, 3) and f.dtype == np.uint8 for f in frames)
     np.testing.assert_array_equal(frames[1], obs["image"][1, ..., -3:])
-    made = gymnasium.make_vec(ENV_ID, num_envs=2, **KW)              # vector entry point
+    made = gymnasium.make_vec(ENV_ID, num_envs=2, max_episode_steps=KW["max_steps"], **NO_LIMIT)
     assert isinstance(made.unwrapped, NavVectorEnv) and made.num_envs == 2
 
 
@@ -225,6 +235,8 @@ def test_vector_autoreset_same_step(venv, env):
     np.testing.assert_array_equal(info["_final_obs"], trunc)
     assert info["final_obs"][0] is not None and all(o is None for o in info["final_obs"][1:])
     assert info["final_info"]["steps"][0] == KW["max_steps"] and info["_final_info"][0]
+    np.testing.assert_array_equal(info["final_info"]["is_success"], info["final_info"]["success"])
+    np.testing.assert_array_equal(info["is_success"], info["success"])
     np.testing.assert_array_equal(info["final_info"]["goal_xy"][0], np.asarray(old_goals[0]))
     assert not np.allclose(info["goal_xy"][0], np.asarray(old_goals[0]))     # a new goal
     for k in range(1, 4):                               # the new episode's first obs: frame repeated
@@ -240,3 +252,63 @@ def test_vector_autoreset_same_step(venv, env):
     np.testing.assert_array_equal(info["final_obs"][1]["goal"], single[0][-1]["goal"])
     np.testing.assert_allclose(info["final_info"]["pose"][1], single[4][-1]["pose"], atol=1e-6)
     assert rew[1] == pytest.approx(single[1][-1], abs=1e-5)
+
+
+# ----------------------------------------------------------------------------- episode length
+
+def test_one_episode_length_setting(env):
+    """max_episode_steps is the one episode length: registered in the spec, gymnasium.make's
+    TimeLimit alone ends episodes (no second, internal limit), make_vec and the classes take it."""
+    default = EnvConfig().max_steps
+    assert gymnasium.spec(ENV_ID).max_episode_steps == default
+    # longer than the env's own default: only make's TimeLimit ends the episode, at that step
+    made = gymnasium.make(ENV_ID, max_episode_steps=default + 5, **NO_LIMIT)
+    made.reset(seed=0, options={"pose": (0.0, 0.0, 0.0), "goal": (2.0, 0.0)})
+    ends = [t for t in range(1, default + 6) if any(made.step(STAND)[2:4])]
+    assert ends == [default + 5]
+    assert gymnasium.make(ENV_ID, **NO_LIMIT).spec.max_episode_steps == default
+    # the EnvConfig field would disagree with make's TimeLimit: refused, naming the right argument
+    with pytest.raises(GTRLError, match="max_episode_steps=20"):
+        gymnasium.make(ENV_ID, **KW)
+    with pytest.raises(GTRLError, match="max_episode_steps=20"):
+        gymnasium.make(ENV_ID, config=EnvConfig(max_steps=20))
+    # make_vec passes the spec's (or its argument) to NavVectorEnv, where it is the env's limit
+    assert gymnasium.make_vec(ENV_ID, num_envs=2, **NO_LIMIT).unwrapped.env.config.max_steps == default
+    made_vec = gymnasium.make_vec(ENV_ID, num_envs=2, max_episode_steps=20, **NO_LIMIT)
+    assert made_vec.unwrapped.env.config.max_steps == 20
+    with pytest.raises(GTRLError, match="max_episode_steps=20"):
+        gymnasium.make_vec(ENV_ID, num_envs=2, **KW)
+    # the classes: max_episode_steps is EnvConfig.max_steps (one compilation), disagreeing is refused
+    assert NavVectorEnv(2, max_episode_steps=20, **NO_LIMIT).env.config.max_steps == 20
+    assert NavGymEnv(max_episode_steps=KW["max_steps"], **KW)._fns is env._fns
+    with pytest.raises(GTRLError, match="same setting"):
+        NavGymEnv(max_episode_steps=30, **KW)
+    with pytest.raises(GTRLError, match=">= 1"):
+        NavGymEnv(max_episode_steps=0, **NO_LIMIT)
+
+
+# ----------------------------------------------------------------------------- SB3's image limits
+
+def test_small_camera_warns_once_where_sb3_is_loaded(monkeypatch):
+    monkeypatch.setattr(gym_adapter, "_WARNED_SHAPES", set())
+    monkeypatch.delitem(sys.modules, "stable_baselines3", raising=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        NavGymEnv(**KW)                                    # 16x12, but no SB3: nothing to say
+        assert caught == []
+        monkeypatch.setitem(sys.modules, "stable_baselines3", types.ModuleType("stable_baselines3"))
+        NavGymEnv(**KW)
+        NavGymEnv(**KW)                                    # once per camera shape
+        NavVectorEnv(2, **KW)
+    assert [w.category for w in caught] == [SmallImageWarning]
+    message = str(caught[0].message)
+    assert "16x12" in message and ">= 36" in message and "SmallImageExtractor" in message
+    assert caught[0].filename == __file__                  # points at the user's line
+    # the rules, as SB3 applies them: NatureCNN's 36 px, and the channel axis guessed as the smallest
+    problems = gym_adapter.sb3_image_problems
+    assert problems(EnvConfig(image_width=64, image_height=48)) == []
+    assert problems(EnvConfig(image_width=36, image_height=36)) == []
+    assert len(problems(EnvConfig(image_width=35, image_height=48))) == 1
+    assert len(problems(EnvConfig(image_width=32, image_height=24))) == 1
+    assert "channel-first" in problems(EnvConfig(image_width=64, image_height=40, frames=16))[0]
+    assert len(problems(EnvConfig(image_width=64, image_height=12))) == 2
