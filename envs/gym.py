@@ -27,7 +27,8 @@ Semantics (both classes):
   and `NavVectorEnv(8, max_episode_steps=50)` (in the last two the env's own time-out; the
   EnvConfig field `max_steps` is the same setting, and the two must agree where both are given).
   gymnasium.make/make_vec refuse `max_steps` (and a config with a non-default one): it would
-  disagree with the spec's TimeLimit.
+  disagree with the spec's TimeLimit. (Gymnasium's TimeLimit also flags `truncated` on a last
+  step that reached the goal or collided; `make(..., max_episode_steps=-1)`: no limit at all.)
 - Seeding follows Gymnasium: `reset(seed=s)` re-seeds `np_random`, from which the jax PRNG key
   of the episode (start, goal, pixel noise of every frame) is drawn, so the same seed replays
   the same episode for the same actions.
@@ -200,7 +201,7 @@ def warn_small_image(cfg: EnvConfig) -> None:
     warnings.warn(
         f"camera {cfg.image_width}x{cfg.image_height} ({shape[2]} channels): Stable-Baselines3's default "
         f"image extractor (CombinedExtractor of 'MultiInputPolicy') cannot take it: {'; '.join(problems)}. "
-        f"Use a camera of at least {NATURE_CNN_MIN_SIDE} px a side wider than the channels (e.g. "
+        f"Use a camera of at least {NATURE_CNN_MIN_SIDE} px a side and taller than its channels (e.g. "
         "image_width=64, image_height=48), or policy_kwargs=dict(features_extractor_class="
         "envs.sb3.SmallImageExtractor) (filter SmallImageWarning then)",
         SmallImageWarning, stacklevel=_user_stacklevel())

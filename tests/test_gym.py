@@ -20,7 +20,9 @@ from envs import EnvConfig  # noqa: E402
 from envs.gym import ENV_ID, NavGymEnv, NavVectorEnv, SmallImageWarning, _newest_frame  # noqa: E402
 from gtrl_common.errors import GTRLError  # noqa: E402
 
-pytestmark = pytest.mark.slow   # end-to-end: `pytest -m "not slow"` skips it
+# end-to-end: `pytest -m "not slow"` skips it; the 16x12 camera is too small for SB3 (warned where
+# SB3 is imported, e.g. by tests/test_sb3.py in the same process; tested below)
+pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::envs.gym.SmallImageWarning")]
 
 # Small and cheap to compile: 16x12 camera, one physics substep, few reset candidates, near goals
 # (the 6 x 6 m open room, inner wall faces at x, y = +-3, pillars at (-1.6, 1.6), (1.6, -1.6)).
