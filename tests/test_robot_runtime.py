@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from gtrl_jax.runtime.robot import FrameStacker, RobotLoop, goal_state, resize_frame
+from gtrl_jax.runtime.robot import Fault, FrameStacker, RobotLoop, goal_state, resize_frame
 
 
 def test_goal_state_hand_values():
@@ -85,8 +85,122 @@ def test_robot_loop_sends_zero_on_stale_and_errors():
                      on_error=errors.append)
     loop.run(max_ticks=4)
     assert sent == [(0.5, 0.1), (0.0, 0.0), (0.0, 0.0), (0.5, 0.1), (0.0, 0.0)]  # last: stop on exit
-    assert isinstance(errors[0], TimeoutError) and isinstance(errors[1], RuntimeError)
+    assert isinstance(errors[0], Fault) and errors[0].reason == "frame_stale"
+    assert isinstance(errors[1], RuntimeError) and str(errors[1]) == "camera unplugged"
+    assert loop.faults == {"frame_stale": 1, "frame_error": 1}
     np.testing.assert_allclose(policy.calls[0][1], [1 / 15, 0.0], atol=1e-7)
+
+
+class _Rig:
+    """A fake robot on a hand-driven clock: each tick reads the next scripted frame and pose,
+    given as (value, timestamp offset from the clock) or a whole reading (`raw`)."""
+
+    FRAME = np.full((4, 4, 3), 9, np.uint8)
+
+    def __init__(self, frames, poses, goal=(1.0, 0.0), **kwargs):
+        self.t, self.sent, self.errors = [100.0], [], []
+        self.policy = _FakePolicy()
+        self._frames, self._poses = iter(frames), iter(poses)
+        self.loop = RobotLoop(self.policy, lambda: self._next(self._frames),
+                              lambda: self._next(self._poses), lambda v, w: self.sent.append((v, w)),
+                              goal_xy=goal, clock=lambda: self.t[0],
+                              sleep=lambda s: self.t.__setitem__(0, self.t[0] + s),
+                              on_error=self.errors.append, **kwargs)
+
+    def _next(self, readings):
+        item = next(readings)
+        if isinstance(item, _Raw):
+            return item.reading
+        value, offset = item
+        return value, self.t[0] + offset
+
+
+class _Raw:
+    """A reading returned as it is (not a (value, clock offset) pair)."""
+
+    def __init__(self, reading):
+        self.reading = reading
+
+
+GOOD_POSE = ((0.0, 0.0, 0.0), 0.0)
+GOOD_FRAME = (_Rig.FRAME, 0.0)
+BAD_READINGS = {   # (frame reading, pose reading) -> the fault it is counted under
+    "nan pose": (GOOD_FRAME, ((np.nan, 0.0, 0.0), 0.0), "pose_invalid"),
+    "inf yaw": (GOOD_FRAME, ((0.0, 0.0, np.inf), 0.0), "pose_invalid"),
+    "2-d pose": (GOOD_FRAME, ((0.0, 0.0), 0.0), "pose_invalid"),
+    "no pose": (GOOD_FRAME, (None, 0.0), "pose_invalid"),
+    "text pose": (GOOD_FRAME, (("a", "b", "c"), 0.0), "pose_invalid"),
+    "empty frame": ((np.zeros((0, 0, 3), np.uint8), 0.0), GOOD_POSE, "frame_invalid"),
+    "float frame": ((np.zeros((4, 4, 3), np.float32), 0.0), GOOD_POSE, "frame_invalid"),
+    "rgba frame": ((np.zeros((4, 4, 4), np.uint8), 0.0), GOOD_POSE, "frame_invalid"),
+    "frame only": (_Raw(_Rig.FRAME), GOOD_POSE, "frame_invalid"),
+    "nan frame time": (_Raw((_Rig.FRAME, np.nan)), GOOD_POSE, "frame_bad_time"),
+    "inf pose time": (GOOD_FRAME, _Raw(((0.0, 0.0, 0.0), np.inf)), "pose_bad_time"),
+    "none pose time": (GOOD_FRAME, _Raw(((0.0, 0.0, 0.0), None)), "pose_bad_time"),
+    "text pose time": (GOOD_FRAME, _Raw(((0.0, 0.0, 0.0), "now")), "pose_bad_time"),
+    "future frame": ((_Rig.FRAME, 5.0), GOOD_POSE, "frame_future"),
+    "future pose": (GOOD_FRAME, ((0.0, 0.0, 0.0), 0.2), "pose_future"),
+    "stale pose": (GOOD_FRAME, ((0.0, 0.0, 0.0), -0.6), "pose_stale"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_READINGS))
+def test_a_bad_reading_stops_the_robot_is_counted_and_keeps_the_goal(name):
+    """Every reading is checked before use: a bad one sends zero velocity, is counted under
+    its reason, never reaches the goal bookkeeping (a NaN pose is not "at the goal"), and the
+    next good reading drives again."""
+    frame, pose, reason = BAD_READINGS[name]
+    rig = _Rig([frame, GOOD_FRAME], [pose, GOOD_POSE])
+    assert rig.loop.tick() == (0.0, 0.0)
+    assert rig.loop.status == reason and rig.loop.faults == {reason: 1}
+    assert [e.reason for e in rig.errors] == [reason]
+    assert rig.loop.leg == 0 and rig.loop.legs == [] and not rig.loop.done
+    assert rig.policy.calls == []
+    assert rig.loop.tick() == (0.5, 0.1) and rig.loop.status == "driving"
+    assert rig.sent == [(0.0, 0.0), (0.5, 0.1)]
+    summary = rig.loop.summary()
+    assert summary["ticks"] == 2 and summary["faults"] == {reason: 1} and not summary["done"]
+
+
+def test_a_nan_pose_never_ends_the_mission():
+    """hypot(NaN) > r is False: unchecked, a NaN pose recorded the last goal as reached."""
+    nan = ((np.nan, np.nan, np.nan), 0.0)
+    rig = _Rig([GOOD_FRAME] * 6, [nan] * 5 + [((0.9, 0.0, 0.0), 0.0)])
+    rig.loop.run(max_ticks=5)
+    assert not rig.loop.done and rig.loop.legs == [] and rig.loop.faults == {"pose_invalid": 5}
+    assert rig.sent == [(0.0, 0.0)] * 6
+    rig.loop.tick()                                  # a real pose inside the radius: reached
+    assert rig.loop.done and rig.loop.legs[0]["goal"] == [1.0, 0.0]
+
+
+def test_timestamps_must_not_go_backwards_and_the_stack_restarts_after_a_fault():
+    dark, bright = np.full((4, 4, 3), 10, np.uint8), np.full((4, 4, 3), 200, np.uint8)
+    rig = _Rig([(dark, 0.0), (bright, -0.15), (bright, 0.0)], [GOOD_POSE] * 3)
+    rig.loop.tick()                                  # frame at t = 100.0
+    rig.t[0] += 0.1                                  # 100.1: a frame stamped 99.95 < 100.0
+    assert rig.loop.tick() == (0.0, 0.0) and rig.loop.faults == {"frame_backwards": 1}
+    rig.t[0] += 0.1
+    assert rig.loop.tick() == (0.5, 0.1)
+    # after the fault the stack holds only the new frame (as at an episode start), never the
+    # frames from before the outage
+    np.testing.assert_array_equal(rig.policy.calls[-1][0], 200)
+
+
+def test_a_reading_slightly_ahead_of_the_clock_is_accepted_within_the_tolerance():
+    rig = _Rig([(_Rig.FRAME, 0.04), (_Rig.FRAME, 0.04)], [GOOD_POSE] * 2)
+    assert rig.loop.tick() == (0.5, 0.1)
+    rig = _Rig([(_Rig.FRAME, 0.04)], [GOOD_POSE], future_tolerance_s=0.01)
+    assert rig.loop.tick() == (0.0, 0.0) and rig.loop.status == "frame_future"
+
+
+def test_a_broken_clock_stops_the_robot_without_a_busy_loop():
+    sent, slept = [], []
+    loop = RobotLoop(_FakePolicy(), lambda: GOOD_FRAME, lambda: GOOD_POSE,
+                     lambda v, w: sent.append((v, w)), goal_xy=(1.0, 0.0),
+                     clock=lambda: math.nan, sleep=slept.append)
+    loop.run(max_ticks=3)
+    assert sent == [(0.0, 0.0)] * 4 and loop.faults == {"clock_invalid": 3}
+    assert slept == [loop.period] * 3
 
 
 def test_robot_loop_runs_at_the_policys_training_rate():
