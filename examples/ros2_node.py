@@ -7,8 +7,12 @@
 Subscribes to a camera (sensor_msgs/Image, rgb8 or bgr8) and odometry (nav_msgs/Odometry) with
 sensor-data QoS, and publishes geometry_msgs/Twist on /cmd_vel through `RobotLoop` at the
 policy's training rate (its metadata's control period: 5 Hz for dt = 0.2 s; another --rate is
-refused unless --override-rate), stopping at each goal in turn; zero velocity when either input
-is older than --stale-after seconds or anything fails.
+refused unless --override-rate), stopping at each goal in turn. Zero velocity whenever a
+reading is bad (no message yet, a malformed image, a non-finite pose, a stamp that is not
+finite, more than --future-tolerance seconds ahead of the node's clock, older than
+--stale-after seconds or older than the previous message) or anything fails: the node logs
+when it stops and why (RobotLoop's fault reason) and when it drives again, and prints the
+fault counts at exit.
 rclpy is imported here only, so the rest of the runtime needs no ROS.
 """
 from __future__ import annotations
@@ -37,6 +41,9 @@ def main(argv=None) -> int:
                     help="run at --rate even though the policy was trained at another rate")
     ap.add_argument("--pause", type=float, default=1.0, help="seconds of zero velocity at a goal")
     ap.add_argument("--stale-after", type=float, default=0.5, help="seconds before an input is stale")
+    ap.add_argument("--future-tolerance", type=float, default=0.05,
+                    help="seconds a message stamp may be ahead of this node's clock (clock "
+                         "skew between machines) before it is refused")
     args = ap.parse_args(argv)
     if len(args.goals) % 2:
         ap.error("--goals takes x y pairs")
@@ -62,9 +69,16 @@ def main(argv=None) -> int:
 
     def on_image(msg: Image) -> None:
         if msg.encoding not in ("rgb8", "bgr8"):
-            node.get_logger().error(f"unsupported image encoding {msg.encoding}")
+            node.get_logger().error(f"unsupported image encoding {msg.encoding}",
+                                    throttle_duration_sec=5.0)
             return
-        img = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)[:, : msg.width * 3]
+        if msg.step < msg.width * 3 or len(msg.data) < msg.height * msg.step:
+            # a truncated message: keep the last good frame, which goes stale and stops the robot
+            node.get_logger().error(f"malformed image ({msg.width}x{msg.height}, step {msg.step}, "
+                                    f"{len(msg.data)} bytes)", throttle_duration_sec=5.0)
+            return
+        img = np.frombuffer(msg.data, np.uint8)[: msg.height * msg.step]
+        img = img.reshape(msg.height, msg.step)[:, : msg.width * 3]
         img = img.reshape(msg.height, msg.width, 3)
         latest["frame"] = (img[..., ::-1] if msg.encoding == "bgr8" else img, stamp(msg))
 
@@ -87,14 +101,25 @@ def main(argv=None) -> int:
         msg.linear.x, msg.angular.z = float(v), float(omega)
         pub.publish(msg)
 
+    # Every fault is a zero-velocity tick; on_error sees each one (throttled here), tick() logs
+    # the changes between driving and stopped.
     loop = RobotLoop(policy, lambda: get("frame"), lambda: get("pose"), send, goals=goals,
                      rate_hz=args.rate, override_rate=args.override_rate, pause_s=args.pause,
-                     stale_after_s=args.stale_after, clock=now,
-                     on_error=lambda e: node.get_logger().warn(str(e), throttle_duration_sec=1.0))
-    legs_logged = [0]
+                     stale_after_s=args.stale_after, future_tolerance_s=args.future_tolerance,
+                     clock=now,
+                     on_error=lambda e: node.get_logger().warn(f"{loop.status}: {e}",
+                                                               throttle_duration_sec=1.0))
+    legs_logged, stopped_for = [0], [None]
+    running = ("driving", "paused", "goal_reached", "done")
 
     def tick() -> None:
         loop.tick()
+        if loop.status not in running and stopped_for[0] != loop.status:
+            node.get_logger().warn(f"stopped (zero velocity): {loop.status}")
+            stopped_for[0] = loop.status
+        elif loop.status in running and stopped_for[0] is not None:
+            node.get_logger().info(f"inputs good again after {stopped_for[0]}: {loop.status}")
+            stopped_for[0] = None
         for leg in loop.legs[legs_logged[0]:]:
             node.get_logger().info(f"reached goal {leg['goal']}: {leg['distance_m']:.2f} m in "
                                    f"{leg['time_s']:.1f} s")
@@ -107,6 +132,9 @@ def main(argv=None) -> int:
         pass
     finally:
         send(0.0, 0.0)
+        summary = loop.summary()
+        print(f"gtrl_policy: {summary['ticks']} ticks, {len(summary['legs'])} of {len(goals)} "
+              f"goals reached, zero-velocity ticks by reason: {summary['faults'] or 'none'}")
         node.destroy_node()
         rclpy.shutdown()
     return 0

@@ -264,3 +264,112 @@ def test_goal_queue_against_the_simulator():
     final = np.asarray(state.info["pose"][:2])
     assert np.hypot(*(final - goals[-1])) <= loop.goal_radius + env.config.v_max * env.config.dt
     assert sent[-1] == (0.0, 0.0) and (0.0, 0.0) in sent[:-1]   # stopped at goal 1, paused
+
+
+def _fake_ros(monkeypatch, script):
+    """Stand-ins for rclpy and the three message packages the ROS example uses: `spin` runs
+    `script(node)`, which publishes messages and fires the node's timer, then stops as Ctrl-C."""
+    import sys
+    import types
+
+    class Msg(types.SimpleNamespace):
+        def __init__(self, **kw):
+            super().__init__(**kw)
+
+    def twist():
+        return Msg(linear=Msg(x=None), angular=Msg(z=None))
+
+    class Node:
+        created = []
+
+        def __init__(self, name):
+            self.created.append(self)
+            self.t, self.subs, self.published, self.logs, self.timer = 50.0, {}, [], [], None
+            log = lambda level: lambda m, **kw: self.logs.append((level, m))  # noqa: E731
+            self.logger = types.SimpleNamespace(info=log("info"), warn=log("warn"), error=log("error"))
+
+        def get_clock(self):
+            return types.SimpleNamespace(now=lambda: types.SimpleNamespace(
+                nanoseconds=int(round(self.t * 1e9))))
+
+        def get_logger(self):
+            return self.logger
+
+        def create_subscription(self, kind, topic, callback, qos):
+            self.subs[kind.__name__] = callback
+
+        def create_publisher(self, kind, topic, depth):
+            return types.SimpleNamespace(publish=lambda m: self.published.append(
+                (m.linear.x, m.angular.z)))
+
+        def create_timer(self, period, callback):
+            self.timer = callback
+
+        def destroy_node(self):
+            pass
+
+    def spin(node):
+        script(node)
+        raise KeyboardInterrupt
+
+    modules = {"rclpy": types.SimpleNamespace(init=lambda: None, spin=spin, shutdown=lambda: None),
+               "rclpy.node": types.SimpleNamespace(Node=Node),
+               "rclpy.qos": types.SimpleNamespace(qos_profile_sensor_data=None),
+               "geometry_msgs.msg": types.SimpleNamespace(Twist=twist),
+               "nav_msgs.msg": types.SimpleNamespace(Odometry=type("Odometry", (), {})),
+               "sensor_msgs.msg": types.SimpleNamespace(Image=type("Image", (), {}))}
+    for name, module in modules.items():
+        monkeypatch.setitem(sys.modules, name, module)
+    return Msg, Node.created
+
+
+def test_ros2_example_stops_on_bad_readings_and_reports_them(monkeypatch, capsys):
+    """examples/ros2_node.py against fake rclpy: zero velocity before any message, on a NaN
+    pose and on a truncated image (the old frame then goes stale); logs each stop and the fault
+    counts at exit."""
+    import importlib.util
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    spec_ = importlib.util.spec_from_file_location("ros2_node", root / "examples" / "ros2_node.py")
+    ros2_node = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(ros2_node)
+    msg = None
+
+    def stamp(node):
+        sec = int(node.t)
+        return msg(stamp=msg(sec=sec, nanosec=int(round((node.t - sec) * 1e9))))
+
+    def image(node, data=None):
+        data = np.full(24 * 32 * 3, 120, np.uint8).tobytes() if data is None else data
+        node.subs["Image"](msg(encoding="rgb8", height=24, width=32, step=96, data=data,
+                               header=stamp(node)))
+
+    def odom(node, x=0.0):
+        node.subs["Odometry"](msg(header=stamp(node), pose=msg(pose=msg(
+            position=msg(x=x, y=0.0), orientation=msg(x=0.0, y=0.0, z=0.0, w=1.0)))))
+
+    def script(node):
+        node.timer()                                   # nothing received yet
+        image(node), odom(node), node.timer()          # good: drives
+        node.t += 0.2
+        image(node), odom(node, x=math.nan), node.timer()   # NaN pose
+        node.t += 0.2
+        image(node, data=b"\0" * 10), odom(node), node.timer()   # truncated image: old frame
+        node.t += 0.4
+        image(node, data=b"\0" * 10), odom(node), node.timer()   # ... now 0.6 s old: stale
+
+    msg, nodes = _fake_ros(monkeypatch, script)
+    policy = root / "examples" / "policies" / "gtrl_lab_demo.npz"
+    assert ros2_node.main(["--policy", str(policy), "--goals", "3", "0"]) == 0
+    (node,) = nodes
+    sent = node.published
+    assert len(sent) == 6 and sent[0] == sent[2] == sent[4] == sent[5] == (0.0, 0.0)
+    assert sent[1] != (0.0, 0.0) and sent[3] != (0.0, 0.0)
+    stops = [m for level, m in node.logs if m.startswith("stopped")]
+    assert stops == [f"stopped (zero velocity): {r}" for r in ("frame_error", "pose_invalid",
+                                                               "frame_stale")]
+    assert any(level == "error" and "malformed image" in m for level, m in node.logs)
+    out = capsys.readouterr().out
+    assert ("zero-velocity ticks by reason: {'frame_error': 1, 'pose_invalid': 1, "
+            "'frame_stale': 1}") in out, out
