@@ -88,12 +88,79 @@ def test_robot_loop_sends_zero_for_non_finite_or_out_of_range_commands(command):
     assert ok[0] == (0.5, 0.2)
 
 
+BAD_META = {   # field -> a value `load` must refuse (the model's fields under "model.")
+    "control_period_s": [0, -0.2, math.nan, 1e-4, 100.0, "0.2"],
+    "frame_spacing_s": [0.0],
+    "v_max": [math.nan, 0.0, -1.0, math.inf, "1.0", None],
+    "omega_max": [math.inf, 0],
+    "goal_lambda": [-15.0, 0.0, math.nan],
+    "goal_radius": [0.0, math.nan],
+    "image_height": [0, 12.0, True],
+    "frames": [0],
+    "channels": [2],
+    "action_mapping": ["v = a0 * v_max; omega = a1 * omega_max"],
+    "gelu": ["tanh"],
+    "ln_eps": [1e-3],
+    "source": [5],
+    "model.encoder": ["resnet"],
+    "model.blocks": [0, "2"],
+    "model.heads": [-2],
+    "model.ln_eps": [0.0, math.nan],
+    "model.gelu_exact": [1],
+    "model.grid": [[3], [3, 0], "3x4"],
+    "model.actor_hidden": [[]],
+    "model.goal_dim": [3],
+    "model.image_width": [32],
+}
+
+
+@pytest.mark.parametrize("field,value", [(f, v) for f, vs in BAD_META.items() for v in vs])
+def test_every_metadata_field_is_checked_at_load(export, tmp_path, field, value):
+    """A control period of 0 (a robot loop at kHz), a NaN v_max, a negative goal normaliser, ...
+    fail at load with the field named, not at the robot."""
+    meta, arrays = _arrays(export)
+    if field.startswith("model."):
+        meta["model"][field[len("model."):]] = value
+    else:
+        meta[field] = value
+    bad = tmp_path / "bad.npz"
+    _write_raw(bad, meta, arrays)
+    with pytest.raises(policy_file.PolicyFileError, match=f"metadata field '{field}'"):
+        inference.load(bad)
+
+
+def test_the_shipped_metadata_fields_pass_and_older_files_without_optional_ones_load(export, tmp_path):
+    meta, arrays = _arrays(export)
+    policy_file.check_meta(meta)
+    for name in ("control_period_s", "frame_spacing_s", "goal_radius", "action_mapping", "gelu",
+                 "ln_eps", "source", "created"):
+        meta.pop(name, None)
+    old = tmp_path / "old.npz"
+    _write_raw(old, meta, arrays)
+    inference.load(old)
+
+
+def test_weights_that_overflow_once_folded_or_in_the_forward_pass_are_refused_at_load(export, tmp_path):
+    meta, arrays = _arrays(export)
+    huge = tmp_path / "huge.npz"          # every weight x1e30: finite, but not multiplied out
+    _write_raw(huge, meta, {k: v * np.float32(1e30) for k, v in arrays.items()})
+    with pytest.raises(policy_file.PolicyFileError, match="overflow float32 once multiplied out"):
+        inference.load(huge)
+    # folds finitely, but the actor's two hidden layers together overflow to inf - inf = NaN
+    scaled = {k: v * np.float32(1e25) if k.startswith("actor/hidden_") and k.endswith("kernel")
+              else v for k, v in arrays.items()}
+    hidden = tmp_path / "hidden.npz"
+    _write_raw(hidden, meta, scaled)
+    with pytest.raises(policy_file.PolicyFileError, match="forward pass on a black image"):
+        inference.load(hidden)
+
+
 def test_wrong_shapes_name_parameter_expected_and_found(export, tmp_path):
     meta, arrays = _arrays(export)
     cases = {
         "kernel": ({**arrays, "encoder/block_0/qkv/kernel": np.zeros((8, 5), np.float32)},
                    meta, r"encoder/block_0/qkv/kernel.*shape \(8, 5\), expected \(8, 24\)"),
-        "image size": (arrays, {**meta, "image_width": 32},
+        "image size": (arrays, {**meta, "image_width": 32, "model": {**meta["model"], "image_width": 32}},
                        r"encoder/patch_embed/kernel.*shape \(96, 8\), expected \(192, 8\)"),
         "missing": ({k: v for k, v in arrays.items() if k != "actor/log_std/bias"}, meta,
                     "actor/log_std/bias.*missing"),

@@ -6,8 +6,10 @@
     a = policy.act_normalized(image_stack, goal)   # the raw action tanh(mean) in [-1, 1]^2
 
 Imports numpy and the standard library only (a robot copies this file, policy_file.py,
-weight_folding.py and robot.py, or installs the project without extras). Safety: `load` refuses files whose weights
-do not fit their metadata or are not finite; `act` refuses goals outside the goal state's range
+weight_folding.py and robot.py, or installs the project without extras). Safety: `load` refuses files whose
+metadata has a field of the wrong type or range, whose weights do not fit their metadata or
+are not finite, or whose folded weights or actions on a black and a white image are not
+finite (weights that overflow float32 once multiplied out); `act` refuses goals outside the goal state's range
 (metres instead of the normalised d̂, say) and raises rather than return a non-finite or
 out-of-range command, so `RobotLoop` stops the robot instead of driving it.
 
@@ -22,6 +24,7 @@ plainly; the tests hold the two together.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -33,7 +36,7 @@ except ImportError:  # pragma: no cover - the copied-files layout
     import policy_file
     import weight_folding
 
-__all__ = ["load", "Policy", "gelu", "command", "GOAL_RANGE"]
+__all__ = ["load", "probe", "Policy", "gelu", "command", "GOAL_RANGE"]
 
 # The goal state's range (eqs. 16–18): d̂ = min(d / λ, 1) ∈ [0, 1], Δφ̂ = Δφ / π ∈ [−1, 1].
 GOAL_RANGE = ((0.0, 1.0), (-1.0, 1.0))
@@ -121,11 +124,55 @@ def command(action, v_max: float, omega_max: float) -> tuple[float, float]:
 
 def load(path) -> "Policy":
     """Load a policy written by `gtrl export`: read and check the file, fold the weights once,
-    then run. Raises `policy_file.PolicyFileError` (a ValueError) if it is not one, if any
-    weight's shape disagrees with its metadata, or if any weight is NaN/inf."""
+    then run. Raises `policy_file.PolicyFileError` (a ValueError) if it is not one, if a
+    metadata field has the wrong type or range, if any weight's shape disagrees with its
+    metadata, if any weight is NaN/inf, or if the folded weights or the actions for a black
+    and a white image are not finite (weights that overflow float32 once multiplied out)."""
+    source = repr(os.fspath(path))
     meta, arrays = policy_file.read(path)
-    policy_file.validate(meta, arrays, repr(os.fspath(path)))
-    return Policy(meta, weight_folding.fold(meta, arrays))
+    policy_file.validate(meta, arrays, source)
+    with np.errstate(over="ignore", invalid="ignore"):   # overflow is checked for just below
+        folded = weight_folding.fold(meta, arrays)
+    bad = _non_finite({f.name: getattr(folded, f.name) for f in dataclasses.fields(folded)})
+    if bad:
+        raise policy_file.PolicyFileError(
+            f"{source}: the weights overflow float32 once multiplied out at load ({bad} is not "
+            f"finite): refusing a policy that cannot produce a finite command; its weights are "
+            f"damaged or far outside a trained network's range")
+    policy = Policy(meta, folded)
+    probe(policy, source)
+    return policy
+
+
+def _non_finite(tree, name: str = "") -> str | None:
+    """The name of the first array in a nested dict/list of arrays with a NaN or inf, or None."""
+    if isinstance(tree, dict):
+        items = tree.items()
+    elif isinstance(tree, (list, tuple)):
+        items = ((str(i), v) for i, v in enumerate(tree))
+    else:
+        is_float = isinstance(tree, np.ndarray) and np.issubdtype(tree.dtype, np.floating)
+        return name if is_float and not np.isfinite(tree).all() else None
+    for key, value in items:
+        found = _non_finite(value, f"{name}.{key}" if name else str(key))
+        if found:
+            return found
+    return None
+
+
+def probe(policy: "Policy", source: str = "policy") -> None:
+    """PolicyFileError unless the policy acts finitely on a black image with the goal state
+    (0, 0) and on a white one with the goal at the range's corner (1, 1)."""
+    shape = (policy.height, policy.width, policy.in_channels)
+    for fill, goal in ((0, (0.0, 0.0)), (255, (1.0, 1.0))):
+        try:
+            with np.errstate(all="ignore"):
+                policy.act(np.full(shape, fill, np.uint8), np.array(goal, np.float32))
+        except FloatingPointError as e:
+            raise policy_file.PolicyFileError(
+                f"{source}: a forward pass on a {'black' if fill == 0 else 'white'} image "
+                f"(goal {goal}) is not finite ({e}): its weights are damaged or overflow "
+                f"float32; refusing to load it") from None
 
 
 class Policy:

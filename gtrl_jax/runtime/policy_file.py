@@ -19,6 +19,7 @@ at the first `act`. `write` is atomic (temp file + rename) with the umask's file
 from __future__ import annotations
 
 import json
+import math
 import os
 import zipfile
 
@@ -33,6 +34,11 @@ _TUPLE_FIELDS = ("grid", "conv_channels", "actor_hidden", "critic_hidden")
 # The camera geometry, owned by the env, written into `model` too (format version 1 had it
 # there) and at the top level of the metadata.
 IMAGE_FIELDS = ("image_height", "image_width", "channels", "frames")
+ENCODERS = ("got", "vit", "convnet")
+ACTION_MAPPING = "v = (a0 + 1) / 2 * v_max; omega = a1 * omega_max"
+# The control period's range (low exclusive): a camera policy deciding every 1 ms or less, or
+# less often than every 10 s, is a damaged file (a period of 0 ran a robot loop at ~3 kHz).
+CONTROL_PERIOD_RANGE = (1e-3, 10.0)
 
 
 class PolicyFileError(ValueError):
@@ -103,12 +109,124 @@ def policy_meta(model: dict, camera, fmt: str = FORMAT, source: str = "") -> dic
             "gelu": "erf" if model.get("gelu_exact", True) else "tanh",
             "goal_lambda": float(camera.lambda_goal), "v_max": float(camera.v_max),
             "omega_max": float(camera.omega_max),
-            "action_mapping": "v = (a0 + 1) / 2 * v_max; omega = a1 * omega_max",
+            "action_mapping": ACTION_MAPPING,
             # what a robot runtime must match: decide every dt (the frame stack spans
             # (frames - 1) * dt), and the goal radius ξ the policy was trained to stop within
             "control_period_s": float(camera.dt), "frame_spacing_s": float(camera.dt),
             "goal_radius": float(camera.goal_radius),
             "source": str(source)}
+
+
+# --- what the metadata must hold ---------------------------------------------------------
+
+class _MetaCheck:
+    """Type and range checks of metadata fields, each failure one PolicyFileError naming the
+    field, the value and what it must be."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, name: str, value, want: str):
+        raise PolicyFileError(f"{self.source}: metadata field {name!r} = {value!r} must be "
+                              f"{want}; the file is damaged or was not written by `gtrl export`: "
+                              f"export it again")
+
+    def integer(self, name: str, value, low: int = 1) -> int:
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
+            self.fail(name, value, f"an integer >= {low}")
+        return value
+
+    def number(self, name: str, value, low: float = 0.0, high: float = math.inf) -> float:
+        """A finite number with low < value <= high."""
+        if not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                and math.isfinite(value) and low < value <= high):
+            want = f"a finite number > {low:g}" + (f" and <= {high:g}" if high < math.inf else "")
+            self.fail(name, value, want)
+        return float(value)
+
+    def choice(self, name: str, value, options: tuple):
+        if not (isinstance(value, type(options[0])) and value in options):
+            self.fail(name, value, f"one of {options}")
+        return value
+
+    def int_list(self, name: str, value, length: int | None = None) -> list:
+        if not (isinstance(value, (list, tuple)) and len(value) >= 1
+                and (length is None or len(value) == length)
+                and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value)):
+            self.fail(name, value, f"a list of {length or 'one or more'} positive integers")
+        return value
+
+
+def check_meta(meta: dict, source: str = "policy file") -> None:
+    """PolicyFileError unless every metadata field an actor's runtime reads has the right type
+    and range: the camera geometry (and the model's copy of it), the action mapping, the goal
+    normaliser, the control period, the goal radius and the model config of its encoder."""
+    c = _MetaCheck(source)
+    model = meta.get("model")
+    if not isinstance(model, dict):
+        c.fail("model", model, "the network config (a JSON object)")
+    for name in IMAGE_FIELDS:
+        if name not in meta:
+            c.fail(name, None, "present (the camera geometry the policy reads)")
+        c.integer(name, meta[name])
+    c.choice("channels", meta["channels"], (1, 3))
+    for name in IMAGE_FIELDS:   # format version 1 keeps a copy in the model config
+        if name in model and model[name] != meta[name]:
+            c.fail(f"model.{name}", model[name], f"equal to {name} = {meta[name]!r}")
+    c.number("goal_lambda", meta.get("goal_lambda"))
+    c.number("v_max", meta.get("v_max"))
+    c.number("omega_max", meta.get("omega_max"))
+    if "action_mapping" in meta:   # the runtime implements this one mapping only
+        c.choice("action_mapping", meta["action_mapping"], (ACTION_MAPPING,))
+    for name in ("control_period_s", "frame_spacing_s"):   # absent in older exports
+        if name in meta:
+            c.number(name, meta[name], *CONTROL_PERIOD_RANGE)
+    if "goal_radius" in meta:
+        c.number("goal_radius", meta["goal_radius"])
+    for name in ("source", "created"):
+        if name in meta and not isinstance(meta[name], str):
+            c.fail(name, meta[name], "a string")
+    _check_model(c, model, meta)
+
+
+def _check_model(c: _MetaCheck, model: dict, meta: dict) -> None:
+    """The ModelConfig fields the runtime builds the actor from (those of its encoder)."""
+    m = lambda name: model.get(name)  # noqa: E731
+    kind = c.choice("model.encoder", m("encoder"), ENCODERS)
+    rows, cols = c.int_list("model.grid", m("grid"), 2)
+    c.choice("model.goal_dim", m("goal_dim"), (2,))
+    c.choice("model.action_dim", m("action_dim"), (2,))
+    c.int_list("model.actor_hidden", m("actor_hidden"))
+    h, w = meta["image_height"], meta["image_width"]
+    if kind != "got":
+        c.integer("model.goal_embed_dim", m("goal_embed_dim"))
+    if kind == "convnet":
+        layers = c.int_list("model.conv_channels", m("conv_channels"))
+        k = c.integer("model.conv_kernel", m("conv_kernel"))
+        stride = c.integer("model.conv_stride", m("conv_stride"))
+        for _ in layers:
+            h, w = (h - k) // stride + 1, (w - k) // stride + 1
+        if min(h, w) < 1:
+            c.fail("model.conv_channels", m("conv_channels"), f"a ConvNet that leaves a feature "
+                   f"map of an {meta['image_height']}x{meta['image_width']} image (kernel {k}, "
+                   f"stride {stride})")
+        return
+    for name in ("dim", "blocks", "heads", "head_dim", "mlp_dim"):
+        c.integer(f"model.{name}", m(name))
+    if h % rows or w % cols:
+        c.fail("model.grid", m("grid"), f"a patch grid dividing the {h}x{w} image")
+    c.number("model.ln_eps", m("ln_eps"))
+    if "ln_eps" in meta and meta["ln_eps"] != m("ln_eps"):
+        c.fail("ln_eps", meta["ln_eps"], f"equal to model.ln_eps = {m('ln_eps')!r}")
+    exact = c.choice("model.gelu_exact", m("gelu_exact"), (True, False))
+    if "gelu" in meta and meta["gelu"] != ("erf" if exact else "tanh"):
+        c.fail("gelu", meta["gelu"], f"{'erf' if exact else 'tanh'} (model.gelu_exact = {exact})")
+    if kind == "vit":
+        c.choice("model.vit_pool", m("vit_pool"), ("cls", "mean"))
+        if c.choice("model.vit_posemb", m("vit_posemb"), ("learned", "sincos")) == "sincos" \
+                and (m("dim") % 4 or m("dim") < 8):
+            c.fail("model.dim", m("dim"), "divisible by 4 and >= 8 for the sin-cos position "
+                   "embedding")
 
 
 # --- what an actor file must hold ---------------------------------------------------------
@@ -186,7 +304,9 @@ def expected_shapes(meta: dict) -> dict[str, tuple[int, ...]]:
 
 def validate(meta: dict, arrays: dict, source: str = "policy file") -> None:
     """PolicyFileError unless every parameter the model needs is there, of the right shape,
-    floating point and finite (extra arrays are refused too: they mean another model)."""
+    floating point and finite (extra arrays are refused too: they mean another model), after
+    `check_meta`."""
+    check_meta(meta, source)
     want = expected_shapes(meta)
     for name, shape in want.items():
         if name not in arrays:
@@ -228,4 +348,6 @@ def payload(arrays: dict, meta: dict) -> dict:
 
 
 __all__ = ["FORMAT", "CIL_FORMAT", "FORMAT_VERSION", "META_KEY", "IMAGE_FIELDS",
-           "PolicyFileError", "read", "model_fields", "image_shape", "policy_meta", "expected_shapes", "validate", "check_finite", "payload"]
+           "PolicyFileError", "read", "model_fields", "image_shape", "policy_meta", "check_meta",
+           "expected_shapes", "validate", "check_finite", "payload", "ENCODERS", "ACTION_MAPPING",
+           "CONTROL_PERIOD_RANGE"]
