@@ -20,3 +20,11 @@ def test_example_policy_loads_and_gives_finite_commands_within_limits():
         v, omega = policy.act(stack, goal)
         assert np.isfinite([v, omega]).all()
         assert 0.0 <= v <= m["v_max"] + 1e-6 and abs(omega) <= m["omega_max"] + 1e-6
+
+
+def test_example_policy_metadata_names_no_folder_of_the_machine_it_came_from():
+    """A shipped file records where it came from by the run folder's name, never a path."""
+    meta = load(POLICY).meta
+    assert meta["source"].startswith("gtrl/checkpoints/4 (agent 0, seed 0")
+    strings = [v for v in meta.values() if isinstance(v, str)]
+    assert not any(s.startswith("/") or "/work/" in s or ":\\" in s for s in strings), strings

@@ -217,6 +217,33 @@ def test_gtrl_export_of_a_run_matches_its_jax_twin_on_env_observations(smoke_run
         np.testing.assert_allclose(a_np, twin.act_normalized(image, goal), atol=1e-5)
         differs |= bool(np.max(np.abs(a_np - other.act_normalized(image, goal))) > 1e-4)
     assert differs  # the file holds agent 1, not agent 0
+    # the source names the run folder, never its absolute path (a shipped file would carry it)
+    source = policy.meta["source"]
+    assert source.startswith(f"{smoke_run.name}/checkpoints/") and str(smoke_run.parent) not in source
+    # an existing file (a robot's) is replaced only with --force
+    before = out.read_bytes()
+    assert cli.main(["export", "--run", str(smoke_run), "--out", str(out)]) == 2
+    assert out.read_bytes() == before
+    assert cli.main(["export", "--run", str(smoke_run), "--out", str(out), "--force"]) == 0
+    assert "agent 0" in inference.load(out).meta["source"]
+
+
+def test_gtrl_export_refuses_to_replace_an_existing_file_without_force(tmp_path, capsys):
+    from cli import main as cli
+
+    out = tmp_path / "policy.npz"
+    out.write_bytes(b"the robot's policy")
+    assert cli.main(["export", "--run", str(tmp_path / "none"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "exists" in err and "--force" in err, err
+    assert out.read_bytes() == b"the robot's policy"
+    # with --force the file may be replaced: the next check (the run) is what fails here
+    assert cli.main(["export", "--run", str(tmp_path / "none"), "--out", str(out), "--force"]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    (tmp_path / "robot.npz").mkdir()
+    assert cli.main(["export", "--run", str(tmp_path), "--out", str(tmp_path / "robot.npz"),
+                     "--force"]) == 2
+    assert "is a folder" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -101,12 +101,14 @@ def load_agent(run_dir, chunk: int | None, agent: int):
 
 def export_agent(run_dir, chunk: int | None, agent: int, out) -> dict:
     """Export agent `agent` of a run's checkpoint (newest when chunk is None) to the policy
-    file `out`; returns its metadata."""
+    file `out`; returns its metadata. Its source names the run folder by its name only
+    ('paper/checkpoints/49 (agent 0, seed 0, 100000 env steps)')."""
     from gtrl_jax.export import export_policy
 
     params, cfg, meta = load_agent(run_dir, chunk, agent)
-    source = (f"{pathlib.Path(run_dir) / 'checkpoints' / str(meta['chunk'])} (agent {agent}, "
-              f"seed {cfg.seed + agent}, {meta['env_steps']} env steps)")
+    # the run folder's name, not its path: a shipped file must not name the machine's folders
+    source = (f"{pathlib.Path(run_dir).resolve().name}/checkpoints/{meta['chunk']} (agent "
+              f"{agent}, seed {cfg.seed + agent}, {meta['env_steps']} env steps)")
     return export_policy(params, cfg.model, out, cfg.env, source=source)
 
 
