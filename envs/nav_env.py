@@ -4,7 +4,9 @@ Pure functions of a `State` (users vmap them): `reset(key)`, `reset_to(key, pose
 `step(state, action)`; `command(action)` maps a in [-1, 1]^2 to (v, omega). One step:
 1. (v, omega) = command(action); `physics_substeps` mjx.steps with velocity targets
    (v cos yaw, v sin yaw, omega), yaw refreshed each substep (config.physics = 'closed_form',
-   the default: the same substep in closed form, see `integrate`);
+   the default: the same substep in closed form, see `integrate`); an action with a NaN or
+   inf component is executed as the stop command (zero velocity, a = (-1, 0)) and flagged in
+   state.info["bad_action"] (1.0), so pose and reward stay finite and the episode still ends;
 2. after every substep the footprint clearance is checked; at the first substep below
    `collision_margin` the robot is put back to the previous (clear) substep with zero
    velocity and the step is a collision — so the robot is never inside an obstacle;
@@ -69,6 +71,7 @@ class Transition(NamedTuple):
     key: jax.Array
     key_noise: jax.Array
     key_reset: jax.Array
+    bad_action: jax.Array   # 1.0 where the action was not finite (and was executed as a stop)
     dr: dict | None = None  # the episode's randomisation (its last command updated), if on
     peds: dict | None = None  # the pedestrians after this step, if any
 
@@ -178,7 +181,7 @@ class NavEnv:
         zero = jnp.float32(0.0)
         info = {"pose": pose, "goal_xy": goal, "success": zero, "collision": zero,
                 "truncation": zero, "steps": jnp.int32(0), "key": key,
-                "prev_dist": dist, "prev_omega": zero}
+                "prev_dist": dist, "prev_omega": zero, "bad_action": zero}
         if dr is not None:
             info["dr"] = dr
         if peds is not None:
@@ -303,6 +306,7 @@ class NavEnv:
         """Physics, flags and reward of one step; the observation is left to the caller."""
         cfg, info = self.config, state.info
         key, k_noise, k_reset = jax.random.split(info["key"], 3)
+        action, bad_action = stop_if_not_finite(action)
         dr = info.get("dr")
         if dr is None:
             v, omega = self.command(action)
@@ -330,13 +334,15 @@ class NavEnv:
         return Transition(data=data, pose=pose, dist=dist, omega=omega, steps=steps,
                           success=f(success), collision=f(collision), truncation=f(truncation),
                           done=f(success | collision | truncation), reward=r, metrics=metrics,
-                          key=key, key_noise=k_noise, key_reset=k_reset, dr=dr, peds=peds)
+                          key=key, key_noise=k_noise, key_reset=k_reset,
+                          bad_action=f(bad_action), dr=dr, peds=peds)
 
     def pack(self, state, tr: Transition, obs, data, pose, goal, steps, prev_dist, prev_omega) -> State:
         """The next State: flags and reward from the transition, pose/goal/obs as given."""
         info = {**state.info, "pose": pose, "goal_xy": goal, "success": tr.success,
                 "collision": tr.collision, "truncation": tr.truncation, "steps": steps,
-                "key": tr.key, "prev_dist": prev_dist, "prev_omega": prev_omega}
+                "key": tr.key, "prev_dist": prev_dist, "prev_omega": prev_omega,
+                "bad_action": tr.bad_action}
         if tr.dr is not None:
             info["dr"] = tr.dr
         if tr.peds is not None:
@@ -345,10 +351,22 @@ class NavEnv:
                              metrics={**state.metrics, **tr.metrics}, info=info)
 
 
+# The action of zero velocity: v = (a0 + 1) / 2 v_max = 0, omega = a1 omega_max = 0.
+STOP_ACTION = (-1.0, 0.0)
+
+
+def stop_if_not_finite(action):
+    """(action, bad): an action with a NaN or inf component becomes STOP_ACTION (traced:
+    jnp.where, no Python branch), so the state never leaves the valid space; `bad` says so."""
+    a = jnp.asarray(action, jnp.float32)
+    bad = ~jnp.all(jnp.isfinite(a), axis=-1)
+    return jnp.where(bad[..., None], jnp.asarray(STOP_ACTION, jnp.float32), a), bad
+
+
 def make_env(world: "str | World" = "lab", config: EnvConfig | None = None, **overrides) -> NavEnv:
     """NavEnv for a world name/path/World; `overrides` replace EnvConfig fields by name."""
     config = dataclass_flags.replace(config or EnvConfig(), **overrides) if overrides else (config or EnvConfig())
     return NavEnv(world, config)
 
 
-__all__ = ["NavEnv", "State", "Transition", "make_env"]
+__all__ = ["NavEnv", "State", "Transition", "make_env", "STOP_ACTION", "stop_if_not_finite"]

@@ -275,6 +275,39 @@ def test_batched_autoreset_equals_the_per_env_step(extra):
             np.testing.assert_array_equal(data(x), data(y))
 
 
+def test_a_non_finite_action_is_a_flagged_stop_and_the_episode_still_ends():
+    """NaN/inf actions (a diverged policy) must never leave the valid state space: each is
+    executed as zero velocity and flagged in info["bad_action"]; pose and reward stay finite,
+    and the episode is truncated at max_steps as ever (it never ended with a NaN pose). With
+    actuation latency on, the last command stays finite too."""
+    env = make_env(env_world(), image_width=8, image_height=6, max_steps=6, dr_latency_p=0.5,
+                   dr_v_scale=(0.8, 1.2))
+    nan, inf = math.nan, math.inf
+    bad_actions = jnp.array([[nan, nan], [nan, 0.5], [0.3, inf], [-inf, 0.0], [nan, nan],
+                             [nan, nan], [nan, nan]], jnp.float32)
+
+    @jax.jit
+    def roll(state, actions):
+        def body(s, a):
+            s = env.step(s, a)
+            return s, (s.info["pose"], s.reward, s.done, s.info["truncation"], s.info["bad_action"])
+        return jax.lax.scan(body, state, actions)[1]
+
+    state = jax.jit(env.reset)(jax.random.key(11))
+    assert float(state.info["bad_action"]) == 0.0
+    poses, rewards, done, trunc, bad = (np.asarray(x) for x in roll(state, bad_actions))
+    assert np.isfinite(poses).all() and np.isfinite(rewards).all()
+    np.testing.assert_array_equal(bad, 1.0)
+    assert int(np.argmax(done > 0)) == env.config.max_steps - 1 and trunc[-2] == 1.0
+    # exactly the stop command a = (-1, 0): the robot stays where it started
+    stop = roll(state, jnp.tile(jnp.array([-1.0, 0.0]), (len(bad_actions), 1)))
+    np.testing.assert_array_equal(poses, stop[0])
+    np.testing.assert_array_equal(rewards, stop[1])
+    np.testing.assert_allclose(poses, np.tile(np.asarray(state.info["pose"]), (len(poses), 1)),
+                               atol=1e-6)
+    np.testing.assert_array_equal(stop[4], 0.0)              # finite actions are not flagged
+
+
 @pytest.mark.slow                        # the mjx caster's env compile (~6 s); test_raycast checks the casters
 def test_mjx_raycaster_env_matches_analytic_on_boxes():
     world = boxes_only(env_world())
