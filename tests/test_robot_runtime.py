@@ -373,3 +373,19 @@ def test_ros2_example_stops_on_bad_readings_and_reports_them(monkeypatch, capsys
     out = capsys.readouterr().out
     assert ("zero-velocity ticks by reason: {'frame_error': 1, 'pose_invalid': 1, "
             "'frame_stale': 1}") in out, out
+
+
+def test_the_stop_is_sent_before_on_error_runs():
+    """An on_error that raises (a logger that fails) must not keep the stop from being sent."""
+    sent = []
+
+    def on_error(e):
+        sent.append("on_error")
+        raise RuntimeError("logger down")
+
+    loop = RobotLoop(_FakePolicy(), lambda: GOOD_FRAME, lambda: ((math.nan, 0.0, 0.0), 0.0),
+                     lambda v, w: sent.append((v, w)), goal_xy=(1.0, 0.0), clock=lambda: 0.0,
+                     on_error=on_error)
+    with pytest.raises(RuntimeError, match="logger down"):
+        loop.tick()
+    assert sent == [(0.0, 0.0), "on_error"] and loop.faults == {"pose_invalid": 1}

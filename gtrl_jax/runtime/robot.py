@@ -300,7 +300,7 @@ class RobotLoop:
 
     def tick(self) -> tuple[float, float]:
         """One decision; returns the (v, ω) that was sent."""
-        v, omega, stage = 0.0, 0.0, "clock"
+        v, omega, stage, error = 0.0, 0.0, "clock", None
         try:
             now = self._now()
             if self.done:
@@ -320,17 +320,15 @@ class RobotLoop:
                     v, omega = self._command(frame, pose)
                     status = "driving"
         except Exception as e:  # noqa: BLE001 — any failure must stop the robot
-            v, omega = 0.0, 0.0
+            v, omega, error = 0.0, 0.0, e
             status = e.reason if isinstance(e, Fault) else f"{stage}_error"
             self.faults[status] = self.faults.get(status, 0) + 1
             # the stack would span the outage: restart it, as at an episode start
             self.stacker.reset()
-            self.status = status
-            if self.on_error is not None:
-                self.on_error(e)
-        self.status = status
-        self.ticks += 1
+        self.status, self.ticks = status, self.ticks + 1
         self.send_command(v, omega)
+        if error is not None and self.on_error is not None:   # after the stop is sent
+            self.on_error(error)
         return v, omega
 
     def run(self, max_ticks: int | None = None) -> None:
