@@ -197,6 +197,9 @@ def _check_model(c: _MetaCheck, model: dict, meta: dict) -> None:
     c.choice("model.goal_dim", m("goal_dim"), (2,))
     c.choice("model.action_dim", m("action_dim"), (2,))
     c.int_list("model.actor_hidden", m("actor_hidden"))
+    c.number("model.ln_eps", m("ln_eps"))   # read for every encoder when folding
+    if "ln_eps" in meta and meta["ln_eps"] != m("ln_eps"):
+        c.fail("ln_eps", meta["ln_eps"], f"equal to model.ln_eps = {m('ln_eps')!r}")
     h, w = meta["image_height"], meta["image_width"]
     if kind != "got":
         c.integer("model.goal_embed_dim", m("goal_embed_dim"))
@@ -215,9 +218,6 @@ def _check_model(c: _MetaCheck, model: dict, meta: dict) -> None:
         c.integer(f"model.{name}", m(name))
     if h % rows or w % cols:
         c.fail("model.grid", m("grid"), f"a patch grid dividing the {h}x{w} image")
-    c.number("model.ln_eps", m("ln_eps"))
-    if "ln_eps" in meta and meta["ln_eps"] != m("ln_eps"):
-        c.fail("ln_eps", meta["ln_eps"], f"equal to model.ln_eps = {m('ln_eps')!r}")
     exact = c.choice("model.gelu_exact", m("gelu_exact"), (True, False))
     if "gelu" in meta and meta["gelu"] != ("erf" if exact else "tanh"):
         c.fail("gelu", meta["gelu"], f"{'erf' if exact else 'tanh'} (model.gelu_exact = {exact})")
