@@ -216,6 +216,10 @@ def test_robot_loop_runs_at_the_policys_training_rate():
         RobotLoop(old, None, None, None, goal_xy=(1.0, 0.0))
     with pytest.raises(ValueError, match="exactly one"):
         RobotLoop(policy, None, None, None)
+    for period in (0.0, -0.2, math.nan, math.inf, "0.2"):   # a policy object not from `load`
+        bad = type("Bad", (), {"meta": {**policy.meta, "control_period_s": period}})()
+        with pytest.raises(ValueError, match="control_period_s"):
+            RobotLoop(bad, None, None, None, goal_xy=(1.0, 0.0))
 
 
 class _Heading:

@@ -212,6 +212,12 @@ class RobotLoop:
     def control_period(meta: dict, rate_hz: float | None, override: bool = False) -> float:
         """Seconds per decision: the policy's training control period, checked against rate_hz."""
         trained = meta.get("control_period_s")
+        # policy_file.CONTROL_PERIOD_RANGE: `load` refuses others; this guards policy objects
+        # that did not come through it (a period of 0 would tick as fast as the CPU allows)
+        if trained is not None and not (isinstance(trained, (int, float))
+                                        and 1e-3 < trained <= 10.0):
+            raise ValueError(f"the policy's control_period_s {trained!r} is not a period in "
+                             f"(0.001, 10] s: a damaged policy file?")
         if rate_hz is None:
             if trained is None:
                 raise ValueError("this policy file does not record its control period (an "
