@@ -27,9 +27,10 @@ import time
 
 
 def variants() -> dict:
-    from envs.randomization import training_ranges
-    return {"plain": {}, "dr": training_ranges(), "crowd": {"pedestrians": 8},
-            "dr_layout": {**training_ranges(), "dr_remove_p": 0.15}}
+    from envs.randomization import overrides_of, training_ranges
+    dr = overrides_of(training_ranges(), changed_only=True)
+    return {"plain": {}, "dr": dr, "crowd": {"pedestrians": 8},
+            "dr_layout": {**dr, "randomization.remove_p": 0.15}}
 
 
 def tests() -> dict:

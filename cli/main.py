@@ -51,7 +51,12 @@ def _did_you_mean(parser: argparse.ArgumentParser, message: str) -> str:
     known = [s for a in parser._actions for s in a.option_strings]
     for word in message.split(":", 1)[1].split():
         if word.startswith("--"):
-            close = difflib.get_close_matches(word.split("=", 1)[0], known, n=1, cutoff=0.75)
+            flag = word.split("=", 1)[0]
+            # the flat --dr-* flags of EnvConfig's randomisation became the group's flags
+            grouped = flag.replace("--dr-", "--randomization.").replace(".dr-", ".randomization.")
+            if grouped != flag and grouped in known:
+                return f"; did you mean {grouped}? (the dr-* flags are now randomization.*)"
+            close = difflib.get_close_matches(flag, known, n=1, cutoff=0.75)
             if close:
                 return f"; did you mean {close[0]}?"
     return ""

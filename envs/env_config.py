@@ -1,4 +1,5 @@
-"""EnvConfig: every number of the navigation env (defaults from docs/REFERENCE.md)."""
+"""EnvConfig: every number of the navigation env (defaults from docs/REFERENCE.md); its domain
+randomisation is one nested group, RandomizationConfig (`EnvConfig.randomization`)."""
 from __future__ import annotations
 
 import dataclasses
@@ -7,6 +8,92 @@ from typing import Literal
 
 from gtrl_common import dataclass_flags
 from gtrl_common.errors import check
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomizationConfig:
+    """Domain randomisation of NavEnv (envs/randomization.py): one draw of looks, camera and
+    dynamics per episode; every field off by default, and then the plain env's program runs."""
+
+    light_deg: float = 0.0
+    """Light direction jitter: azimuth +- this many degrees, elevation +- half of it."""
+    light_intensity: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the directional (diffuse) light."""
+    ambient: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the ambient light."""
+    gamma: tuple[float, float] = (1.0, 1.0)
+    """Range of the per-episode exposure curve: linear colour c -> c ** gamma."""
+    hue: float = 0.0
+    """Hue shift of every primitive (and of the floor), +- this fraction of the colour circle."""
+    saturation: tuple[float, float] = (1.0, 1.0)
+    """Range of the per-primitive saturation factor."""
+    value: tuple[float, float] = (1.0, 1.0)
+    """Range of the per-primitive brightness (HSV value) factor."""
+    floor_tile: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the floor checker's tile size."""
+    camera_height: float = 0.0
+    """Camera mount height jitter, +- metres."""
+    camera_pitch_deg: float = 0.0
+    """Camera pitch jitter, +- degrees (positive: the optical axis tilts up)."""
+    camera_yaw_deg: float = 0.0
+    """Camera yaw jitter against the robot's heading, +- degrees."""
+    fov_scale: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the field of view (the lens circle still spans the width)."""
+    noise_scale: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on image_noise_std (no effect when that is 0)."""
+    blur_p: float = 0.0
+    """Probability that an episode's frames are blurred (a 2x2 box filter)."""
+    frame_drop_p: float = 0.0
+    """Probability per step that the camera repeats its previous frame."""
+    remove_p: float = 0.0
+    """Probability that each primitive not named wall* is absent from an episode (seen and felt)."""
+    v_scale: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the commanded linear speed (the robot's true v_max)."""
+    omega_scale: tuple[float, float] = (1.0, 1.0)
+    """Range of the factor on the commanded angular speed."""
+    latency_p: float = 0.0
+    """Probability per step that the previous command is applied instead of the new one."""
+
+
+    @property
+    def enabled(self) -> bool:
+        """Whether any field differs from its default (the plain env's program otherwise)."""
+        return self != RandomizationConfig()
+
+    def __post_init__(self):
+        label = lambda name: f"EnvConfig.randomization.{name}"
+        for name in ("light_intensity", "ambient", "saturation", "value", "noise_scale",
+                     "v_scale", "omega_scale"):
+            _check_range(label(name), getattr(self, name), 0.0)
+        _check_range(label("gamma"), self.gamma, 0.1, 10.0)
+        _check_range(label("floor_tile"), self.floor_tile, 0.1)
+        _check_range(label("fov_scale"), self.fov_scale, 0.1)
+        for name in ("light_deg", "hue", "camera_height", "camera_pitch_deg", "camera_yaw_deg",
+                     "blur_p", "frame_drop_p", "latency_p", "remove_p"):
+            _check_number(label(name), getattr(self, name), 0.0)
+        for name in ("blur_p", "frame_drop_p", "latency_p", "remove_p"):
+            check(getattr(self, name) <= 1.0, f"{label(name)} is a probability (<= 1), "
+                                               f"got {getattr(self, name)!r}")
+        check(self.hue <= 0.5, f"{label('hue')} must be <= 0.5 (half the colour circle), "
+                               f"got {self.hue}")
+        check(self.camera_pitch_deg < 45.0 and self.camera_yaw_deg < 45.0,
+              f"{label('camera_pitch_deg')} and camera_yaw_deg must be < 45 degrees")
+
+
+def _check_number(label: str, v, low=None, strict: bool = False) -> None:
+    check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+          f"{label} must be a finite number, got {v!r}")
+    if low is not None:
+        ok = v > low if strict else v >= low
+        check(ok, f"{label} must be {'>' if strict else '>='} {low}, got {v!r}")
+
+
+def _check_range(label: str, v, low, high=math.inf) -> None:
+    check(isinstance(v, tuple) and len(v) == 2
+          and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                  and math.isfinite(x) for x in v) and low <= v[0] <= v[1] <= high,
+          f"{label} must be a range (low, high) with {low} <= low <= high"
+          f"{f' <= {high}' if math.isfinite(high) else ''}, got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,51 +173,8 @@ class EnvConfig:
     """Pedestrians start at least this far from the robot's start, metres."""
     pedestrian_robot_gap: float = 0.1
     """A pedestrian waits rather than step within this gap of the robot's footprint circle, m."""
-    # ---- domain randomisation (envs/randomization.py): drawn per episode; all off by default
-    dr_light_deg: float = 0.0
-    """Light direction jitter: azimuth +- this many degrees, elevation +- half of it."""
-    dr_light_intensity: tuple[float, float] = (1.0, 1.0)
-    """Range of the factor on the directional (diffuse) light."""
-    dr_ambient: tuple[float, float] = (1.0, 1.0)
-    """Range of the factor on the ambient light."""
-    dr_gamma: tuple[float, float] = (1.0, 1.0)
-    """Range of the per-episode exposure curve: linear colour c -> c ** gamma."""
-    dr_hue: float = 0.0
-    """Hue shift of every primitive (and of the floor), +- this fraction of the colour circle."""
-    dr_saturation: tuple[float, float] = (1.0, 1.0)
-    """Range of the per-primitive saturation factor."""
-    dr_value: tuple[float, float] = (1.0, 1.0)
-    """Range of the per-primitive brightness (HSV value) factor."""
-    dr_floor_tile: tuple[float, float] = (1.0, 1.0)
-    """Range of the factor on the floor checker's tile size."""
-    dr_camera_height: float = 0.0
-    """Camera mount height jitter, +- metres."""
-    dr_camera_pitch_deg: float = 0.0
-    """Camera pitch jitter, +- degrees (positive: the optical axis tilts up)."""
-    dr_camera_yaw_deg: float = 0.0
-    """Camera yaw jitter against the robot's heading, +- degrees."""
-    dr_fov_scale: tuple[float, float] = (1.0, 1.0)
-    """Range of the factor on the field of view (the lens circle still spans the width)."""
-    dr_noise_scale: tuple[float, float] = (1.0, 1.0)
-    """Range of the factor on image_noise_std (no effect when that is 0)."""
-    dr_blur_p: float = 0.0
-    """Probability that an episode's frames are blurred (a 2x2 box filter)."""
-    dr_frame_drop_p: float = 0.0
-    """Probability per step that the camera repeats its previous frame."""
-    dr_remove_p: float = 0.0
-    """Probability that each primitive not named wall* is absent from an episode (seen and felt)."""
-    dr_v_scale: tuple[float, float] = (1.0, 1.0)
-    """Range of the factor on the commanded linear speed (the robot's true v_max)."""
-    dr_omega_scale: tuple[float, float] = (1.0, 1.0)
-    """Range of the factor on the commanded angular speed."""
-    dr_latency_p: float = 0.0
-    """Probability per step that the previous command is applied instead of the new one."""
-
-    @property
-    def randomized(self) -> bool:
-        """Whether any dr_ field differs from its default (the plain env's program otherwise)."""
-        return any(getattr(self, f.name) != f.default for f in dataclasses.fields(self)
-                   if f.name.startswith("dr_"))
+    randomization: RandomizationConfig = dataclasses.field(default_factory=RandomizationConfig)
+    """Domain randomisation drawn per episode (envs/randomization.py); all off by default."""
 
     def __post_init__(self):
         def integer(name, low):
@@ -139,12 +183,7 @@ class EnvConfig:
                   f"EnvConfig.{name} must be an integer >= {low}, got {v!r}")
 
         def number(name, low=None, strict=False):
-            v = getattr(self, name)
-            check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
-                  f"EnvConfig.{name} must be a finite number, got {v!r}")
-            if low is not None:
-                ok = v > low if strict else v >= low
-                check(ok, f"EnvConfig.{name} must be {'>' if strict else '>='} {low}, got {v!r}")
+            _check_number(f"EnvConfig.{name}", getattr(self, name), low, strict)
 
         integer("image_width", 2)
         integer("image_height", 2)
@@ -176,15 +215,15 @@ class EnvConfig:
         check(self.start_clearance >= self.collision_margin,
               f"EnvConfig.start_clearance ({self.start_clearance}) must be >= collision_margin "
               f"({self.collision_margin}), or episodes could start in collision")
-        self._check_randomization(number)
+        self._check_randomization()
         number("pedestrian_radius", 0.0, strict=True)
         number("pedestrian_keepout", 0.0)
         number("pedestrian_robot_gap", 0.0)
-        self._check_range("pedestrian_speed", 0.0, 3.0)
-        check(self.pedestrian_height > self.camera_height + self.dr_camera_height,
+        _check_range("EnvConfig.pedestrian_speed", self.pedestrian_speed, 0.0, 3.0)
+        top = self.camera_height + self.randomization.camera_height
+        check(self.pedestrian_height > top,
               f"EnvConfig.pedestrian_height ({self.pedestrian_height} m) must be above the "
-              f"camera (camera_height + dr_camera_height = "
-              f"{self.camera_height + self.dr_camera_height} m)")
+              f"camera (camera_height + randomization.camera_height = {top} m)")
         check(self.pedestrian_speed[1] * self.dt <= 2 * (self.pedestrian_radius + 0.02),
               "EnvConfig.pedestrian_speed's high end x dt must be <= 2 x (pedestrian_radius + "
               "0.02 m), or a pedestrian could step through a thin wall")
@@ -192,42 +231,41 @@ class EnvConfig:
               f"EnvConfig.goal_max_distance ({self.goal_max_distance}) must be >= "
               f"goal_min_distance ({self.goal_min_distance})")
 
-    def _check_range(self, name, low, high=math.inf) -> None:
-        v = getattr(self, name)
-        check(isinstance(v, tuple) and len(v) == 2
-              and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                      and math.isfinite(x) for x in v) and low <= v[0] <= v[1] <= high,
-              f"EnvConfig.{name} must be a range (low, high) with {low} <= low <= high"
-              f"{f' <= {high}' if math.isfinite(high) else ''}, got {v!r}")
-
-    def _check_randomization(self, number) -> None:
-        span = self._check_range
-
-        for name in ("dr_light_intensity", "dr_ambient", "dr_saturation", "dr_value",
-                     "dr_noise_scale", "dr_v_scale", "dr_omega_scale"):
-            span(name, 0.0)
-        span("dr_gamma", 0.1, 10.0)
-        span("dr_floor_tile", 0.1)
-        span("dr_fov_scale", 0.1)
-        for name in ("dr_light_deg", "dr_hue", "dr_camera_height", "dr_camera_pitch_deg",
-                     "dr_camera_yaw_deg"):
-            number(name, 0.0)
-        for name in ("dr_blur_p", "dr_frame_drop_p", "dr_latency_p", "dr_remove_p"):
-            number(name, 0.0)
-            check(getattr(self, name) <= 1.0, f"EnvConfig.{name} is a probability (<= 1), "
-                                               f"got {getattr(self, name)!r}")
-        check(self.dr_hue <= 0.5, f"EnvConfig.dr_hue must be <= 0.5 (half the colour circle), "
-                                  f"got {self.dr_hue}")
-        check(self.dr_camera_pitch_deg < 45.0 and self.dr_camera_yaw_deg < 45.0,
-              "EnvConfig.dr_camera_pitch_deg and dr_camera_yaw_deg must be < 45 degrees")
-        check(self.dr_camera_height < self.camera_height - 0.05,
-              f"EnvConfig.dr_camera_height ({self.dr_camera_height} m) must keep the camera at "
-              f"least 0.05 m above the floor (camera_height {self.camera_height} m)")
-        check(self.fov_deg * self.dr_fov_scale[1] < 360.0,
-              f"EnvConfig.fov_deg x dr_fov_scale's high end must stay < 360 degrees, got "
-              f"{self.fov_deg * self.dr_fov_scale[1]}")
+    def _check_randomization(self) -> None:
+        """What the randomisation may do to this camera (its own ranges check themselves)."""
+        r = self.randomization
+        check(isinstance(r, RandomizationConfig),
+              f"EnvConfig.randomization must be a RandomizationConfig, got {type(r).__name__}")
+        check(r.camera_height < self.camera_height - 0.05,
+              f"EnvConfig.randomization.camera_height ({r.camera_height} m) must keep the camera "
+              f"at least 0.05 m above the floor (camera_height {self.camera_height} m)")
+        check(self.fov_deg * r.fov_scale[1] < 360.0,
+              f"EnvConfig.fov_deg x randomization.fov_scale's high end must stay < 360 degrees, "
+              f"got {self.fov_deg * r.fov_scale[1]}")
 
 
 def default_config(**overrides) -> EnvConfig:
     """EnvConfig with the docs/REFERENCE.md defaults, plus any field overrides (GTRLError on typos)."""
     return dataclass_flags.replace(EnvConfig(), **overrides) if overrides else EnvConfig()
+
+
+LEGACY_PREFIX = "dr_"
+"""Prefix of the randomisation fields in configs written before they were grouped."""
+
+
+def legacy_overrides(overrides: dict) -> dict:
+    """EnvConfig overrides by name with a flat `dr_NAME` of an older config (a study folder's
+    settings) renamed to its `randomization.NAME`."""
+    return {("randomization." + k[len(LEGACY_PREFIX):] if k.startswith(LEGACY_PREFIX) else k): v
+            for k, v in overrides.items()}
+
+
+def from_dict(d: dict) -> EnvConfig:
+    """EnvConfig of its JSON dict (`dataclasses.asdict`: a run's config.json, a checkpoint's or
+    a dataset's metadata), also of one written with the flat `dr_*` fields (TypeError on fields
+    this version does not know)."""
+    d = dict(d)
+    legacy = {k[len(LEGACY_PREFIX):]: d.pop(k) for k in list(d) if k.startswith(LEGACY_PREFIX)}
+    if legacy:
+        d["randomization"] = {**legacy, **d.get("randomization", {})}
+    return dataclass_flags.from_dict(EnvConfig, d)

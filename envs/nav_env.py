@@ -11,7 +11,7 @@ Pure functions of a `State` (users vmap them): `reset(key)`, `reset_to(key, pose
 3. reward r_h + r_a + r_g + r_c (+ r_s), success within goal_radius (collision wins when
    both happen), time-out after max_steps = truncation (done = 1, truncation = 1);
 4. a new fisheye frame (noise from the state's key) is appended to the frame stack.
-With domain randomisation on (EnvConfig's dr_* fields, envs/randomization.py) each episode
+With domain randomisation on (EnvConfig.randomization, envs/randomization.py) each episode
 draws its looks, camera and dynamics at reset (state.info["dr"]); off, nothing of it runs.
 With `pedestrians` > 0, moving cylinders walk the world (envs/pedestrians.py, state.info["peds"]):
 they move first in each step, and touching one is a collision like touching a wall.
@@ -88,10 +88,10 @@ class NavEnv:
                                     cfg.camera_forward, cfg.camera_height)
         self.renderer = Renderer(self.camera, self.arrays, cfg.raycaster, cfg.channels,
                                  cfg.image_noise_std, self.mjx_model, self.robot_body,
-                                 cfg.dr_camera_height, cfg.pedestrians, cfg.pedestrian_radius,
-                                 cfg.pedestrian_height)
+                                 cfg.randomization.camera_height, cfg.pedestrians,
+                                 cfg.pedestrian_radius, cfg.pedestrian_height)
         self.sampler = EpisodeSampler(self.world, cfg)
-        # by geom id, what dr_remove_p may take out: everything but the floor and the walls
+        # by geom id, what randomization.remove_p may take out: all but the floor and the walls
         self.removable = [False] + [not p.name.startswith("wall")
                                     for p in (*self.world.boxes, *self.world.cylinders)]
         self._data0 = self._initial_data()
@@ -198,7 +198,7 @@ class NavEnv:
     def draw_randomization(self, key):
         """The episode's domain randomisation drawn from (a fold of) its reset key, or None
         when it is off."""
-        if not self.config.randomized:
+        if not self.config.randomization.enabled:
             return None
         return randomization.draw(jax.random.fold_in(key, randomization.DR_SALT), self.config,
                                   self.renderer.tables, self.removable)
@@ -246,7 +246,7 @@ class NavEnv:
         if prev_image is None:
             image = repeated
         else:
-            if look is not None and cfg.dr_frame_drop_p > 0:   # the camera repeats its frame
+            if look is not None and cfg.randomization.frame_drop_p > 0:  # the camera repeats a frame
                 dropped, _ = randomization.step_coins(key, cfg)
                 frame = jnp.where(dropped, prev_image[..., -cfg.channels:], frame)
             image = jnp.concatenate([prev_image[..., cfg.channels:], frame], axis=-1)

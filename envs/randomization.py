@@ -1,7 +1,8 @@
 """Domain randomisation: one draw of looks, camera and dynamics per episode, on device.
 
-EnvConfig's `dr_*` fields are all off by default, and then nothing here runs: the plain env's
-program (and its numbers) stay exactly as they were. When any is on (`EnvConfig.randomized`),
+EnvConfig.randomization's fields (a `RandomizationConfig`) are all off by default, and then
+nothing here runs: the plain env's program (and its numbers) stay exactly as they were. When any
+is on (`RandomizationConfig.enabled`),
 every episode draws an `Episode` dict at reset, per env, from a key folded out of the reset key
 (so the start, goal and pixel-noise streams are those of the plain env), and keeps it in
 `state.info["dr"]` until the next reset:
@@ -11,15 +12,17 @@ every episode draws an `Episode` dict at reset, per env, from a key folded out o
   the floor checker's tile size scaled;
 - camera: mount height, pitch and yaw jitter, a field-of-view factor (the lens circle still
   spans the image width), a factor on the pixel noise, 2x2 box blur with probability
-  `dr_blur_p`; per step, the previous frame repeated with probability `dr_frame_drop_p`;
+  `blur_p`; per step, the previous frame repeated with probability `frame_drop_p`;
 - dynamics: factors on the commanded v and omega; per step, the previous command applied
-  instead of the new one with probability `dr_latency_p` (a one-step latency);
-- layout: each primitive not named wall* absent with probability `dr_remove_p` (invisible to
+  instead of the new one with probability `latency_p` (a one-step latency);
+- layout: each primitive not named wall* absent with probability `remove_p` (invisible to
   the caster and to the collision checks; the episode sampler and the expert plan around the
   full world, which stays valid: removing obstacles only frees space).
 Obstacles are not moved or added (the procedural worlds vary layouts between runs).
 `training_ranges()` and `held_out_ranges()` are the two sets of ranges the project trains and
-tests with (the held-out one lies outside the training one wherever it can).
+tests with (the held-out one lies outside the training one wherever it can); `ranges(name)` is
+one of them as EnvConfig overrides (`randomization.NAME` keys, as the
+`--env.randomization.*` flags give them).
 """
 from __future__ import annotations
 
@@ -31,82 +34,92 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import shading
-from envs.env_config import EnvConfig
+from envs.env_config import RandomizationConfig
 from gtrl_common.errors import GTRLError
 
 DR_SALT = 0x0D12   # folded into the reset key: the randomisation's own stream
 _STEP_SALT = 0x0D13  # folded into a step's key for its frame-drop and latency coins
 
 
-def training_ranges() -> dict:
-    """EnvConfig overrides of the randomisation the project trains with (`--randomize`)."""
-    return dict(dr_light_deg=40.0, dr_light_intensity=(0.6, 1.4), dr_ambient=(0.7, 1.3),
-                dr_gamma=(0.8, 1.25), dr_hue=0.08, dr_saturation=(0.6, 1.4),
-                dr_value=(0.7, 1.3), dr_floor_tile=(0.7, 1.4), dr_camera_height=0.03,
-                dr_camera_pitch_deg=3.0, dr_camera_yaw_deg=3.0, dr_fov_scale=(0.95, 1.05),
-                dr_noise_scale=(0.5, 2.0), dr_blur_p=0.2, dr_frame_drop_p=0.03,
-                dr_v_scale=(0.9, 1.1), dr_omega_scale=(0.9, 1.1), dr_latency_p=0.05)
+def training_ranges() -> RandomizationConfig:
+    """The randomisation the project trains with (`--randomize`)."""
+    return RandomizationConfig(
+        light_deg=40.0, light_intensity=(0.6, 1.4), ambient=(0.7, 1.3), gamma=(0.8, 1.25),
+        hue=0.08, saturation=(0.6, 1.4), value=(0.7, 1.3), floor_tile=(0.7, 1.4),
+        camera_height=0.03, camera_pitch_deg=3.0, camera_yaw_deg=3.0, fov_scale=(0.95, 1.05),
+        noise_scale=(0.5, 2.0), blur_p=0.2, frame_drop_p=0.03, v_scale=(0.9, 1.1),
+        omega_scale=(0.9, 1.1), latency_p=0.05)
 
 
-def held_out_ranges() -> dict:
+def held_out_ranges() -> RandomizationConfig:
     """Wider ranges than training_ranges() (a randomised lab that training never saw)."""
-    return dict(dr_light_deg=70.0, dr_light_intensity=(0.3, 1.8), dr_ambient=(0.5, 1.5),
-                dr_gamma=(0.6, 1.6), dr_hue=0.2, dr_saturation=(0.3, 1.7),
-                dr_value=(0.5, 1.5), dr_floor_tile=(0.5, 2.0), dr_camera_height=0.06,
-                dr_camera_pitch_deg=6.0, dr_camera_yaw_deg=6.0, dr_fov_scale=(0.9, 1.1),
-                dr_noise_scale=(0.25, 3.0), dr_blur_p=0.4, dr_frame_drop_p=0.08,
-                dr_v_scale=(0.8, 1.2), dr_omega_scale=(0.8, 1.2), dr_latency_p=0.15)
+    return RandomizationConfig(
+        light_deg=70.0, light_intensity=(0.3, 1.8), ambient=(0.5, 1.5), gamma=(0.6, 1.6),
+        hue=0.2, saturation=(0.3, 1.7), value=(0.5, 1.5), floor_tile=(0.5, 2.0),
+        camera_height=0.06, camera_pitch_deg=6.0, camera_yaw_deg=6.0, fov_scale=(0.9, 1.1),
+        noise_scale=(0.25, 3.0), blur_p=0.4, frame_drop_p=0.08, v_scale=(0.8, 1.2),
+        omega_scale=(0.8, 1.2), latency_p=0.15)
 
 
 def ranges(name: str) -> dict:
-    """EnvConfig overrides of every dr_ field for "off", "training" or "held-out"."""
-    table = {"training": training_ranges, "held-out": held_out_ranges, "off": dict}
+    """EnvConfig overrides setting every randomisation field (`randomization.NAME` keys) for
+    "off", "training" or "held-out"."""
+    table = {"training": training_ranges, "held-out": held_out_ranges, "off": RandomizationConfig}
     if name not in table:
         raise GTRLError(f"unknown randomisation {name!r}; choose one of {sorted(table)}")
-    off = {f.name: f.default for f in dataclasses.fields(EnvConfig) if f.name.startswith("dr_")}
-    return {**off, **table[name]()}
+    return overrides_of(table[name]())
+
+
+def overrides_of(rc: RandomizationConfig, changed_only: bool = False) -> dict:
+    """EnvConfig overrides (`randomization.NAME` keys) of every field of `rc`, or of those that
+    differ from the defaults."""
+    off = RandomizationConfig()
+    return {f"randomization.{f.name}": getattr(rc, f.name) for f in dataclasses.fields(rc)
+            if not changed_only or getattr(rc, f.name) != getattr(off, f.name)}
 
 
 def draw(key, cfg, tables: shading.ShadingTables, removable=None) -> dict:
-    """One episode's randomisation (a dict of float32 arrays; see the module docstring);
-    `removable`: (G,) bool by geom id, the primitives `dr_remove_p` may take out."""
+    """One episode's randomisation (a dict of float32 arrays; see the module docstring) under
+    the EnvConfig `cfg`; `removable`: (G,) bool by geom id, the primitives `remove_p` may take
+    out."""
+    r = cfg.randomization
     k = iter(jax.random.split(key, 24))   # one key per draw below (17), room to add
     uni = lambda lo_hi, shape=(): jax.random.uniform(next(k), shape, jnp.float32, *lo_hi)
     sym = lambda a, shape=(): jax.random.uniform(next(k), shape, jnp.float32, -a, a)
     az0 = math.atan2(shading.LIGHT_DIR[1], shading.LIGHT_DIR[0])
     el0 = math.asin(shading.LIGHT_DIR[2])
-    az = az0 + jnp.deg2rad(sym(cfg.dr_light_deg))
-    el = jnp.clip(el0 + jnp.deg2rad(sym(0.5 * cfg.dr_light_deg)), math.radians(10), math.pi / 2)
+    az = az0 + jnp.deg2rad(sym(r.light_deg))
+    el = jnp.clip(el0 + jnp.deg2rad(sym(0.5 * r.light_deg)), math.radians(10), math.pi / 2)
     light = jnp.stack([jnp.cos(el) * jnp.cos(az), jnp.cos(el) * jnp.sin(az), jnp.sin(el)])
     # colours: the primitives' rows 1.., then the floor's two tiles sharing one jitter
     n = tables.geoms.shape[0] - 1
-    hue, sat, val = sym(cfg.dr_hue, (n + 1,)), uni(cfg.dr_saturation, (n + 1,)), \
-        uni(cfg.dr_value, (n + 1,))
+    hue, sat, val = sym(r.hue, (n + 1,)), uni(r.saturation, (n + 1,)), \
+        uni(r.value, (n + 1,))
     base = jnp.concatenate([jnp.asarray(tables.geoms[1:, 9:12]), jnp.asarray(tables.floor_rgb)])
     idx = jnp.concatenate([jnp.arange(n), jnp.array([n, n])])
     rgb = jitter_colours(base, hue[idx], sat[idx], val[idx])
     out = {}
-    if cfg.dr_remove_p > 0:
-        keep = ~jax.random.bernoulli(next(k), cfg.dr_remove_p, (tables.geoms.shape[0],))
+    if r.remove_p > 0:
+        keep = ~jax.random.bernoulli(next(k), r.remove_p, (tables.geoms.shape[0],))
         out["present"] = (keep | ~np.asarray(removable, bool)).astype(jnp.float32)
     return {
         **out,
         "light_dir": light,
-        "diffuse": shading.DIFFUSE * uni(cfg.dr_light_intensity),
-        "ambient": shading.AMBIENT * uni(cfg.dr_ambient),
-        "gamma": uni(cfg.dr_gamma),
+        "diffuse": shading.DIFFUSE * uni(r.light_intensity),
+        "ambient": shading.AMBIENT * uni(r.ambient),
+        "gamma": uni(r.gamma),
         # row 0 of the geom table is the floor (shaded from floor_rgb): it keeps its colour
         "geom_rgb": jnp.concatenate([jnp.asarray(tables.geoms[:1, 9:12]), rgb[:n]]),
         "floor_rgb": rgb[n:],
-        "floor_tile": tables.floor_tile * uni(cfg.dr_floor_tile),
-        "camera_height": cfg.camera_height + sym(cfg.dr_camera_height),
-        "camera_pitch": jnp.deg2rad(sym(cfg.dr_camera_pitch_deg)),
-        "camera_yaw": jnp.deg2rad(sym(cfg.dr_camera_yaw_deg)),
-        "fov_scale": uni(cfg.dr_fov_scale),
-        "noise_scale": uni(cfg.dr_noise_scale),
-        "blur": jax.random.bernoulli(next(k), cfg.dr_blur_p).astype(jnp.float32),
-        "v_scale": uni(cfg.dr_v_scale),
-        "omega_scale": uni(cfg.dr_omega_scale),
+        "floor_tile": tables.floor_tile * uni(r.floor_tile),
+        "camera_height": cfg.camera_height + sym(r.camera_height),
+        "camera_pitch": jnp.deg2rad(sym(r.camera_pitch_deg)),
+        "camera_yaw": jnp.deg2rad(sym(r.camera_yaw_deg)),
+        "fov_scale": uni(r.fov_scale),
+        "noise_scale": uni(r.noise_scale),
+        "blur": jax.random.bernoulli(next(k), r.blur_p).astype(jnp.float32),
+        "v_scale": uni(r.v_scale),
+        "omega_scale": uni(r.omega_scale),
         "prev_action": jnp.array([-1.0, 0.0], jnp.float32),   # at rest: v = 0, omega = 0
     }
 
@@ -164,11 +177,14 @@ def blur(frame):
 
 
 def step_coins(key, cfg):
-    """(frame dropped, command late) booleans of one step (False where their p is 0)."""
+    """(frame dropped, command late) booleans of one step under the EnvConfig `cfg` (False
+    where their p is 0)."""
     k_drop, k_late = jax.random.split(jax.random.fold_in(key, _STEP_SALT))
     coin = lambda k, p: jax.random.bernoulli(k, p) if p > 0 else jnp.bool_(False)
-    return coin(k_drop, cfg.dr_frame_drop_p), coin(k_late, cfg.dr_latency_p)
+    r = cfg.randomization
+    return coin(k_drop, r.frame_drop_p), coin(k_late, r.latency_p)
 
 
-__all__ = ["ranges", "draw", "training_ranges", "held_out_ranges", "jitter_colours", "rgb_to_hsv",
-           "hsv_to_rgb", "camera_rays", "blur", "step_coins", "DR_SALT"]
+__all__ = ["ranges", "overrides_of", "draw", "training_ranges", "held_out_ranges",
+           "jitter_colours", "rgb_to_hsv", "hsv_to_rgb", "camera_rays", "blur", "step_coins",
+           "DR_SALT"]

@@ -68,6 +68,12 @@ def test_an_unknown_flag_is_one_line_with_a_hint(capsys, tmp_path):
     assert _exit_code(["nosuchcommand"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gtrl: error:") and "gtrl --help" in err[0]
+    # the flat --dr-* flags of older versions point to their randomisation group's flags
+    for command, old, new in (("train", "--env.dr-hue", "--env.randomization.hue"),
+                              ("render", "--dr-blur-p", "--randomization.blur-p")):
+        assert _exit_code([command, "--out", str(tmp_path / "x"), old, "0.1"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"did you mean {new}?" in err[0], err
 
 
 def test_version_is_the_package_version(capsys, monkeypatch):

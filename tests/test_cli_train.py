@@ -77,7 +77,7 @@ def test_overrides_layer_over_presets():
     ns = parser.parse_args(["train", "--preset", "smoke", "--out", "x", "--seeds", "3",
                             "--env.image-width", "32", "--env.image-height", "24",
                             "--model.blocks", "2", "--no-progress"])
-    train_kw = dataclass_flags.overrides(ns, tc.TrainConfig)
+    train_kw = dataclass_flags.overrides(ns, tc.TrainConfig, skip=("env", "model"))
     env_kw = dataclass_flags.overrides(ns, EnvConfig, prefix="env.")
     model_kw = dataclass_flags.overrides(ns, ModelConfig, prefix="model.")
     cfg = tc.build(tc.preset(ns.preset), train_kw, env_kw, model_kw)
@@ -108,6 +108,47 @@ def test_help_lists_nested_flags():
     for flag in ("--preset", "--seeds", "--resume", "--init", "--env.image-width",
                  "--model.blocks", "--model.critic-layout", "--updates-per-step"):
         assert flag in text
+
+
+def test_a_nested_config_is_a_group_of_flags():
+    """EnvConfig.randomization (a RandomizationConfig) is `--env.randomization.*` in train and
+    eval, `--randomization.*` in render (whose EnvConfig flags have no prefix); its flags come
+    back as dotted overrides that `replace` and `build` route into the group; --help shows the
+    group under its own heading."""
+    from envs.env_config import EnvConfig, RandomizationConfig
+    from gtrl_common import dataclass_flags
+    from gtrl_common.errors import GTRLError
+    parser = cli.build_parser()
+    ns = parser.parse_args(["train", "--out", "x", "--env.randomization.hue", "0.15",
+                            "--env.randomization.gamma", "0.8", "1.2", "--env.image-width", "32"])
+    env_kw = dataclass_flags.overrides(ns, EnvConfig, prefix="env.")
+    assert env_kw == {"image_width": 32, "randomization.hue": 0.15,
+                      "randomization.gamma": (0.8, 1.2)}
+    assert dataclass_flags.overrides(ns, tc.TrainConfig, skip=("env", "model")) == {}
+    cfg = tc.build(tc.preset("smoke"), {}, env_kw, {})
+    assert cfg.env.randomization == RandomizationConfig(hue=0.15, gamma=(0.8, 1.2))
+    assert cfg.env.image_width == 32 and tc.from_dict(cfg.to_dict()) == cfg
+    sub = parser._subparsers._group_actions[0].choices
+    for command, flag in (("train", "--env.randomization.light-deg"),
+                          ("eval", "--env.randomization.light-deg"),
+                          ("render", "--randomization.light-deg")):
+        text = sub[command].format_help()
+        heading = f"RandomizationConfig fields ({flag.rsplit('.', 1)[0]}.*)"
+        assert heading in text and flag in text, command
+        group = text[text.index(heading):]
+        assert "Domain randomisation drawn per episode" in group   # the field's docstring
+        assert "Light direction jitter" in group and "--env.image-width" not in group
+    # replace: a whole group, a dict of its fields and dotted keys (those over the whole)
+    base = EnvConfig()
+    both = dataclass_flags.replace(base, randomization=RandomizationConfig(hue=0.1),
+                                   **{"randomization.blur_p": 0.5})
+    assert both.randomization == RandomizationConfig(hue=0.1, blur_p=0.5)
+    assert dataclass_flags.replace(base, randomization={"hue": 0.1}) == \
+        dataclass_flags.replace(base, **{"randomization.hue": 0.1})
+    with pytest.raises(GTRLError, match=r"\['randomization.hu'\].*FIELD one of \[.*'hue'"):
+        dataclass_flags.replace(base, **{"randomization.hu": 0.1})
+
+
 
 
 def _printed_config(argv, capsys):

@@ -245,7 +245,8 @@ def test_map_where_computes_the_chosen_rows_only():
     assert calls == [] and not np.asarray(a).any()           # nothing ended: no pass at all
 
 
-@pytest.mark.parametrize("extra", [{}, dict(pedestrians=3, dr_remove_p=0.2, dr_light_deg=20.0)],
+@pytest.mark.parametrize("extra", [{}, {"pedestrians": 3, "randomization.remove_p": 0.2,
+                                       "randomization.light_deg": 20.0}],
                          ids=["plain", "dr+pedestrians"])
 def test_batched_autoreset_equals_the_per_env_step(extra):
     """The batched step (new episodes drawn only where one ended) gives the per-env AutoReset's

@@ -91,13 +91,13 @@ def image_shape_of(demos) -> tuple[int, int, int]:
 
 def env_config_of(demos):
     """The EnvConfig the dataset was collected with (from its manifest)."""
-    from envs.env_config import EnvConfig
+    from envs.env_config import from_dict
 
     raw = demos.manifest.get("env")
     if not isinstance(raw, dict):
         raise GTRLError("the dataset manifest has no env config; collect it again with `gtrl collect`")
     try:
-        return EnvConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+        return from_dict(raw)
     except TypeError as e:
         raise GTRLError(f"the dataset's env config does not match this gtrl version ({e})") from None
 

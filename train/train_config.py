@@ -20,6 +20,7 @@ from gtrl_common import dataclass_flags
 from gtrl_common.errors import check
 from gtrl_common.errors import GTRLError
 from envs.env_config import EnvConfig
+from envs.env_config import from_dict as env_from_dict
 from gtrl_jax.model_config import ModelConfig
 
 # ModelConfig fields of older run folders: the image geometry now lives in EnvConfig alone.
@@ -238,7 +239,7 @@ def from_dict(d: dict) -> TrainConfig:
     """Inverse of `TrainConfig.to_dict` (the run folder's config.json)."""
     d = dict(d)
     try:
-        env = EnvConfig(**_tupled(EnvConfig, d.pop("env", {})))
+        env = env_from_dict(d.pop("env", {}))   # also a flat dr_* one of older run folders
         model = {k: v for k, v in d.pop("model", {}).items() if k not in _LEGACY_MODEL_FIELDS}
         model = ModelConfig(**_tupled(ModelConfig, model))
         return TrainConfig(env=env, model=model, **_tupled(TrainConfig, d))

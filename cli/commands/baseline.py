@@ -62,7 +62,7 @@ def run(args) -> int:
 
     env_over = {"image_width": 16, "image_height": 12}
     env_over.update(dataclass_flags.overrides(args, EnvConfig, prefix="env."))
-    env_cfg = EnvConfig(**env_over)
+    env_cfg = dataclass_flags.replace(EnvConfig(), **env_over)
     planner_cfg = PlannerConfig(**dataclass_flags.overrides(args, PlannerConfig, prefix="planner."))
     json_path = pathlib.Path(args.json or f"baseline_{args.planner}_{pathlib.Path(str(args.world)).stem}.json")
     if json_path.parent != pathlib.Path("") and not json_path.parent.is_dir():

@@ -50,7 +50,8 @@ def run(args) -> int:
     if args.episodes < 1 or args.batch < 1 or not args.noise >= 0:
         raise GTRLError(f"--episodes and --batch must be >= 1 and --noise >= 0, got "
                         f"{args.episodes}, {args.batch}, {args.noise}")
-    env_cfg = EnvConfig(**dataclass_flags.overrides(args, EnvConfig, prefix="env."))
+    env_cfg = dataclass_flags.replace(EnvConfig(),
+                                      **dataclass_flags.overrides(args, EnvConfig, prefix="env."))
     expert_cfg = ExpertConfig(**dataclass_flags.overrides(args, ExpertConfig, prefix="expert."))
     env = make_env(args.world, env_cfg)
     expert = Expert(env, expert_cfg)

@@ -2,7 +2,7 @@
 
     gtrl render --world lab --out runs/render/lab.png
     gtrl render --randomize --same-pose --out runs/render/dr.png      # one pose, 8 randomised looks
-    gtrl render --randomize held-out --dr-hue 0.3 --out runs/render/wide.png
+    gtrl render --randomize held-out --randomization.hue 0.3 --out runs/render/wide.png
     gtrl render --pedestrians 8 --walk 4 --out runs/render/crowd.png  # one expert episode
 """
 from __future__ import annotations
@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--randomize", nargs="?", const="training", default=None,
                         choices=("training", "held-out"),
                         help="domain randomisation with the training ranges (or the wider "
-                             "held-out ones) of envs/randomization.py; --dr-* flags override them")
+                             "held-out ones) of envs/randomization.py; --randomization.* flags "
+                             "override them")
     parser.add_argument("--walk", type=int, default=None, metavar="EVERY",
                         help="one episode driven by the expert instead: a frame every EVERY "
                              "steps, the map with its poses and the pedestrians' tracks")

@@ -4,7 +4,7 @@
     gtrl train --preset smoke --out /tmp/smoke --env.image-width 32 --model.blocks 2
     gtrl train --out runs/paper --resume [--total-steps 200000]
     gtrl train --preset paper --out runs/ft --init pretrained.npz   # DIL encoder + actor
-    gtrl train --preset demo --out runs/dr --randomize --env.dr-hue 0.15   # domain randomisation
+    gtrl train --preset demo --out runs/dr --randomize --env.randomization.hue 0.15  # domain randomisation
     gtrl train --preset fast --out runs/lr --seeds 8 --sweep actor_lr=1e-3,3e-4 critic_lr=1e-3,3e-4
         # 4 learning-rate combinations x 2 agents in one vmapped program (RUN/sweep.csv)
 
@@ -44,7 +44,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--randomize", nargs="?", const="training", default=None,
                         choices=("training", "held-out"),
                         help="domain randomisation with envs/randomization.py's training (or "
-                             "held-out) ranges; --env.dr-* flags override single ranges")
+                             "held-out) ranges; --env.randomization.* flags override single ranges")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved configuration (preset + flags) as JSON and exit "
                              "without creating anything")
@@ -63,9 +63,7 @@ def resolve(args):
     from train import train_config as tc
 
     out = pathlib.Path(args.out)
-    train_kw = dataclass_flags.overrides(args, tc.TrainConfig)
-    train_kw.pop("env", None)
-    train_kw.pop("model", None)
+    train_kw = dataclass_flags.overrides(args, tc.TrainConfig, skip=("env", "model"))
     env_kw = dataclass_flags.overrides(args, EnvConfig, prefix="env.")
     if getattr(args, "randomize", None):
         from envs.randomization import ranges

@@ -59,6 +59,9 @@ class Study:
             if isinstance(saved.get("sizes"), dict):
                 saved["sizes"] = {**{k: v for k, v in defaults.items() if k not in saved["sizes"]},
                                   **saved["sizes"]}
+                if isinstance(saved["sizes"].get("env"), dict):   # flat dr_* of older folders
+                    from envs.env_config import legacy_overrides
+                    saved["sizes"]["env"] = legacy_overrides(saved["sizes"]["env"])
                 for settings in (saved, mine):  # how the runs are scheduled, not what they are
                     settings["sizes"].pop("parallel_methods", None)
             if saved != mine:

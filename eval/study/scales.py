@@ -115,17 +115,18 @@ _DICTS = ("env", "train", "model", "planner")   # StudyScale fields that hold ov
 
 def scale(name: str, overrides: dict | None = None) -> StudyScale:
     """The named scale with `overrides` ({field: value}; `env.F`, `train.F`, `model.F`,
-    `planner.F` set one key of those dicts), GTRLError naming the valid names and fields otherwise."""
+    `planner.F` set one key of those dicts, F dotted for a nested group such as
+    `env.randomization.hue`), GTRLError naming the valid names and fields otherwise."""
     if name not in SCALES:
         raise GTRLError(f"unknown study scale {name!r}; choose one of {sorted(SCALES)}")
     base = SCALES[name]
     changes, fields = {}, {f.name: f for f in dataclasses.fields(StudyScale)}
     for key, value in (overrides or {}).items():
-        group, _, field = key.rpartition(".")
-        if group in _DICTS:
+        group, _, field = key.partition(".")
+        if field and group in _DICTS:
             changes[group] = {**changes.get(group, getattr(base, group)), field: value}
             continue
-        if group or key not in fields or key == "name":
+        if field or key not in fields or key == "name":
             raise GTRLError(f"unknown study setting {key!r}; settable: "
                             f"{sorted(set(fields) - {'name'} - set(_DICTS))} and "
                             f"{' / '.join(g + '.FIELD' for g in _DICTS)}")
