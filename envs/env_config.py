@@ -54,7 +54,6 @@ class RandomizationConfig:
     latency_p: float = 0.0
     """Probability per step that the previous command is applied instead of the new one."""
 
-
     @property
     def enabled(self) -> bool:
         """Whether any field differs from its default (the plain env's program otherwise)."""

@@ -236,9 +236,8 @@ def test_removed_furniture_is_neither_seen_nor_felt():
     assert out[0.0][0] > 0 and out[1.0] == (0.0, pytest.approx(-2.6 + 15 * 0.2, abs=1e-3))
 
 
-# ---- the nested group (EnvConfig.randomization) draws what the flat dr_* fields drew
-# Pinned from the code before the 19 flat `dr_*` fields became EnvConfig.randomization (the
-# same config, seed and actions; every array was bit-identical between the two versions).
+# ---- the nested group (EnvConfig.randomization) draws what the flat dr_* fields drew:
+# numbers of the env with the 19 flat `dr_*` fields for the same config, seed and actions.
 _PINNED_OVERRIDES = {**randomization.ranges("held-out"), "randomization.remove_p": 0.2,
                      "randomization.frame_drop_p": 0.5, "randomization.latency_p": 0.5}
 _PINNED_DRAW = {"gamma": 1.0968886613845825, "diffuse": 0.6827112436294556,
