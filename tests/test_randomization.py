@@ -26,7 +26,8 @@ def test_off_by_default_and_in_the_presets():
     env = make_env("lab", **SMALL)
     assert env.draw_randomization(jax.random.key(0)) is None     # so reset keeps no "dr"
     assert randomization.training_ranges().enabled and randomization.held_out_ranges().enabled
-
+    with pytest.raises(GTRLError, match="must be a RandomizationConfig"):
+        EnvConfig(randomization={"hue": 0.1})   # a dict goes through default_config/replace
 
 
 @pytest.mark.parametrize("field, value, message", [
@@ -44,8 +45,6 @@ def test_bad_ranges_are_one_clear_error(field, value, message):
     if field not in ("camera_height", "fov_scale"):
         with pytest.raises(GTRLError, match=message):
             RandomizationConfig(**{field: value})
-    with pytest.raises(GTRLError, match="must be a RandomizationConfig"):
-        EnvConfig(randomization={"hue": 0.1})
 
 
 def test_hsv_matches_colorsys():
