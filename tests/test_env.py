@@ -281,8 +281,8 @@ def test_a_non_finite_action_is_a_flagged_stop_and_the_episode_still_ends():
     executed as zero velocity and flagged in info["bad_action"]; pose and reward stay finite,
     and the episode is truncated at max_steps as ever (it never ended with a NaN pose). With
     actuation latency on, the last command stays finite too."""
-    env = make_env(env_world(), image_width=8, image_height=6, max_steps=6, dr_latency_p=0.5,
-                   dr_v_scale=(0.8, 1.2))
+    env = make_env(env_world(), image_width=8, image_height=6, max_steps=6,
+                   randomization={"latency_p": 0.5, "v_scale": (0.8, 1.2)})
     nan, inf = math.nan, math.inf
     bad_actions = jnp.array([[nan, nan], [nan, 0.5], [0.3, inf], [-inf, 0.0], [nan, nan],
                              [nan, nan], [nan, nan]], jnp.float32)
