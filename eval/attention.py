@@ -22,8 +22,9 @@ import numpy as np
 
 from gtrl_jax.attention_perturbation import perturb_attention
 
-__all__ = ["readout_attention", "gini", "shannon", "rollout", "attention_flow", "patch_map",
-           "attention_figure", "save_attention_grid", "perturb_attention"]
+__all__ = ["readout_attention", "gini", "shannon", "tv_distance", "concentration", "rollout",
+           "attention_flow", "patch_map", "attention_figure", "save_attention_grid",
+           "perturb_attention"]
 
 GOAL_DISTANCE_SCALE = 15.0   # metres per unit of d_hat (the env's lambda_goal)
 
@@ -92,6 +93,37 @@ def shannon(p, axis: int = -1) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         q = p / p.sum(axis=-1, keepdims=True)
         return -np.where(q > 0, q * np.log(np.where(q > 0, q, 1.0)), 0.0).sum(axis=-1)
+
+
+def tv_distance(p, q, axis: int = -1) -> np.ndarray:
+    """Total-variation distance 0.5 * sum_i |p_i - q_i| of two distributions along `axis`
+    (each normalised to sum 1 first; vectorised over the other axes): 0 for identical maps,
+    1 for maps with disjoint supports. How far the readout attention moves when the goal
+    changes and the image does not (eval/goal_attention.py)."""
+    p, q = _distribution_last(p, axis), _distribution_last(q, axis)
+    if p.shape != q.shape:
+        raise ValueError(f"tv_distance needs two arrays of one shape, got {p.shape} and {q.shape}")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 0.5 * np.abs(p / p.sum(-1, keepdims=True) - q / q.sum(-1, keepdims=True)).sum(-1)
+
+
+def concentration(readout) -> dict:
+    """Gini and Shannon-Wiener indices of readout attention (..., heads, P) (key 0 already
+    dropped, e.g. `readout_attention(..., renormalise=False)`), three ways:
+    "map": of the head-averaged map (one map per frame, as the paper's figures show it);
+    "per_head": of each head's own map, (..., heads);
+    "head_mean": the mean over heads of the per-head values (not the same as "map": averaging
+    maps that peak on different patches spreads the mass, which lowers the map's Gini).
+    Returns {"gini": {map, per_head, head_mean}, "shannon": {...}} of float64 arrays."""
+    r = np.asarray(readout, np.float64)
+    if r.ndim < 2:
+        raise ValueError(f"readout attention must be (..., heads, P), got shape {r.shape}")
+    out = {}
+    for name, index in (("gini", gini), ("shannon", shannon)):
+        heads = index(r)
+        out[name] = {"map": index(r.mean(axis=-2)), "per_head": heads,
+                     "head_mean": heads.mean(axis=-1)}
+    return out
 
 
 def _block_matrices(attentions, residual: bool) -> tuple[np.ndarray, bool]:

@@ -3,7 +3,8 @@ and against episodes, their summary numbers and the methods figure.
 
 Definitions (the study's, written here because the paper gives only curves):
 - success/return per chunk: the training episodes that ended in that chunk (stochastic policy),
-  per seed, then mean ± std over seeds;
+  per seed, then the mean over seeds with its 95 % bootstrap CI (the seeds resampled per chunk,
+  eval/study/stats.py);
 - area under the success curve (AUC): the mean success over the run, i.e. the trapezoid integral
   of the seed-mean success over env steps divided by the steps covered (1 = success from the
   first chunk on);
@@ -11,7 +12,11 @@ Definitions (the study's, written here because the paper gives only curves):
   (None if never);
 - training efficiency of A over B: AUC_A / AUC_B - 1 (in %): how much more success A has
   collected over the same env steps. The paper reports "+129 % / +86 %" (GoT-SAC vs ViT-SAC /
-  ConvNet-SAC) from its reward curves without a formula; this is the closest reading.
+  ConvNet-SAC) from its reward curves without a formula; this is the closest reading. Its CI:
+  the seeds of A and of B resampled independently (stats.compare, kind "ratio");
+- per seed (the replicates of every comparison): the AUC of that seed's curve, and its final
+  success = the mean success of the last tenth of the run's chunks (at least one; the last
+  chunk alone may have no finished episode).
 """
 from __future__ import annotations
 
@@ -53,10 +58,21 @@ def steps_to(steps, values, level: float):
     return None
 
 
+def final_per_seed(values) -> np.ndarray:
+    """Per seed (rows of (S, C)), the mean of the last max(1, C // 10) chunks (NaN skipped)."""
+    v = np.asarray(values, float)
+    tail = v[:, -max(1, v.shape[1] // 10):]
+    with np.errstate(all="ignore"):
+        return np.array([np.nanmean(r) if np.isfinite(r).any() else math.nan for r in tail])
+
+
 def summary(curves: dict) -> dict:
-    """The table numbers of one method's seed curves."""
+    """The table numbers of one method's seed curves (seed-mean curve), and per seed the AUC
+    and final success (the replicates of the report's comparisons)."""
     mean = np.nanmean(curves["success"], axis=0)
     return {"auc_success": auc(curves["env_steps"], mean),
+            "auc_per_seed": [auc(curves["env_steps"], row) for row in curves["success"]],
+            "final_success_per_seed": final_per_seed(curves["success"]).tolist(),
             "steps_to_50": steps_to(curves["env_steps"], mean, 0.5),
             "steps_to_80": steps_to(curves["env_steps"], mean, 0.8),
             "final_success": float(mean[-1]), "final_return": float(np.nanmean(curves["return"][:, -1])),
@@ -70,27 +86,39 @@ def efficiency(a: dict, b: dict) -> float:
     return 100.0 * (a["auc_success"] / b["auc_success"] - 1.0)
 
 
+def efficiency_ci(a: dict, b: dict) -> dict:
+    """Training efficiency of A over B (summaries) with its 95 % CI, in %: stats.compare of the
+    per-seed AUCs, kind "ratio" ({"effect", "ci", "p_improvement", ...}, scaled to %)."""
+    from eval.study import stats
+    out = stats.compare(a["auc_per_seed"], b["auc_per_seed"], kind="ratio")
+    out["effect"] = 100.0 * out["effect"]
+    out["ci"] = None if out["ci"] is None else [100.0 * c for c in out["ci"]]
+    return out
+
+
 def curves_figure(curves_by_method: dict, labels: dict, path, title: str) -> None:
-    """2 x 2 figure: success and return vs env steps and vs episodes, mean ± std over seeds."""
+    """2 x 2 figure: success and return vs env steps and vs episodes, the mean over seeds and
+    its 95 % bootstrap CI band (stats.curve_band)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from eval.figures import save_figure
+    from eval.study.stats import curve_band
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.4))
     for i, (name, c) in enumerate(curves_by_method.items()):
         for row, (key, label) in enumerate((("success", "success rate"), ("return", "episode return"))):
-            m, s = np.nanmean(c[key], axis=0), np.nanstd(c[key], axis=0)
+            m, band = curve_band(c[key])
             for col, x in enumerate((c["env_steps"], np.nanmean(c["episodes"], axis=0))):
                 ax = axes[row, col]
                 ax.plot(x, m, color=f"C{i}", label=labels.get(name, name))
-                ax.fill_between(x, m - s, m + s, color=f"C{i}", alpha=0.2)
+                ax.fill_between(x, band[0], band[1], color=f"C{i}", alpha=0.2)
                 ax.set_xlabel("env steps per agent" if col == 0 else "training episodes per agent")
                 ax.set_ylabel(label)
                 ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
+    fig.suptitle(f"{title}\nbands: 95 % bootstrap CI of the mean over seeds", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)

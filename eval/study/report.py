@@ -21,12 +21,35 @@ def _f(x, digits: int = 3) -> str:
     return str(x)
 
 
+def _p_text(c: dict) -> str:
+    p, ci = c.get("p_improvement"), c.get("p_improvement_ci")
+    if p is None or not math.isfinite(p):
+        return "–"
+    return f"{p:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
+
+
 def _pct(x) -> str:
     return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:+.0f} %"
 
 
-def blocks(results: dict, meta: dict, scale) -> list:
-    """The report as [("h", text) | ("p", text) | ("table", header, rows) | ("img", path, alt)]."""
+def _ci(x: dict, digits: int = 3) -> str:
+    """'0.512 [0.400, 0.610]' of a stats.interval result."""
+    if not x or x.get("value") is None or not math.isfinite(x["value"]):
+        return "–"
+    ci = x.get("ci")
+    return f"{x['value']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
+
+
+def _verdict_blocks(results: dict, folder, world: str) -> list:
+    from eval.study import verdict
+    header, rows = verdict.table(verdict.claims(results, folder, world))
+    return [("h", "Verdict: the paper's claims at this scale"), ("p", verdict.RULE),
+            ("table", header, rows)]
+
+
+def blocks(results: dict, meta: dict, scale, folder=None) -> list:
+    """The report as [("h", text) | ("p", text) | ("table", header, rows) | ("img", path, alt)].
+    `folder`: the study folder (the verdicts read the per-agent evaluations kept there)."""
     changed = meta.get("overrides") or {}
     b = [("h", f"GTRL study — {meta['scale']} scale{' (changed sizes)' if changed else ''}, "
                f"world {meta['world']}"),
@@ -35,6 +58,7 @@ def blocks(results: dict, meta: dict, scale) -> list:
                f"{meta['machine']['cpu']}), jax {meta['machine']['jax']}. Every number here is "
                f"this scale's ({scale.seeds} seeds x {scale.total_steps} env steps per method); "
                f"the paper's are beside them for comparison, not as claims of this scale."),
+         *_verdict_blocks(results, folder, meta["world"]),
          ("table", ["stage", "wall time"], [[s, f"{r.get('wall_s', math.nan):.0f} s"]
                                             for s, r in results.items()])]
     if changed:
@@ -43,17 +67,45 @@ def blocks(results: dict, meta: dict, scale) -> list:
                           + f". Its numbers are those of these sizes, not of the {meta['scale']} "
                             f"scale as shipped."))
     if "methods" in results:
+        from eval.study import stats
+        from eval.study.curves import efficiency, efficiency_ci
         r = results["methods"]
+        t = r["table"]
+
+        def per_seed(v, key):
+            return stats.interval(v[key]) if key in v else {}
+
+        def iqm(v, key):
+            return stats.interval(v[key], "iqm") if key in v else {}
+
         b += [("h", "1. Methods: learning curves"), ("img", "methods/learning_curves.png", "curves"),
-              ("table", ["method", "AUC success", "steps to 50 %", "steps to 80 %", "final success",
+              ("p", "AUC success: the mean success over the run (seed-mean curve); per seed, "
+                    "the mean and the interquartile mean (IQM) over seeds with 95 % bootstrap "
+                    "CIs; final success: the last tenth of each seed's chunks."),
+              ("table", ["method", "seeds", "AUC success", "AUC mean [CI] over seeds",
+                         "AUC IQM [CI]", "final success [CI]", "steps to 50 %", "steps to 80 %",
                          "final return"],
-               [[LABELS[k], _f(v["auc_success"]), _f(v["steps_to_50"]), _f(v["steps_to_80"]),
-                 _f(v["final_success"]), _f(v["final_return"], 1)] for k, v in r["table"].items()]),
-              ("table", ["training efficiency (AUC ratio − 1)", "ours", "paper"],
-               [["GoT-SAC vs ViT-SAC", _pct(r["efficiency"]["got_vs_vit_pct"]), "+129 %"],
-                ["GoT-SAC vs ConvNet-SAC", _pct(r["efficiency"]["got_vs_convnet_pct"]), "+86 %"],
-                ["GTRL vs GoT-SAC", _pct(r["efficiency"]["gtrl_vs_got_pct"]), "(faster, no number)"]])]
+               [[LABELS[k], v.get("seeds", "–"), _f(v["auc_success"]),
+                 _ci(per_seed(v, "auc_per_seed")), _ci(iqm(v, "auc_per_seed")),
+                 _ci(per_seed(v, "final_success_per_seed")), _f(v["steps_to_50"]),
+                 _f(v["steps_to_80"]), _f(v["final_return"], 1)] for k, v in t.items()])]
+        rows = []
+        for a, c, paper in (("got_sac", "vit_sac", "+129 %"), ("got_sac", "convnet_sac", "+86 %"),
+                            ("gtrl", "got_sac", "(faster, no number)")):
+            if "auc_per_seed" in t[a] and "auc_per_seed" in t[c]:
+                e = efficiency_ci(t[a], t[c])
+                p = e["p_improvement_ci"]
+                rows.append([f"{LABELS[a]} vs {LABELS[c]}", _pct(e["effect"]) + (
+                    f" [{e['ci'][0]:+.0f}, {e['ci'][1]:+.0f}]" if e["ci"] else ""),
+                    f"{e['p_improvement']:.2f}" + (f" [{p[0]:.2f}, {p[1]:.2f}]" if p else ""),
+                    paper])
+            else:
+                rows.append([f"{LABELS[a]} vs {LABELS[c]}",
+                             _pct(efficiency(t[a], t[c])), "–", paper])
+        b.append(("table", ["training efficiency (AUC ratio − 1)", "ours [95 % CI]",
+                            "P(A > B) over seeds [CI]", "paper"], rows))
     if "boxplot" in results:
+        from eval.study import stats, verdict
         r = results["boxplot"]
         b += [("h", "2. Success on the fixed evaluation set"),
               ("img", "boxplot/success_boxplot.png", "boxplot"),
@@ -61,33 +113,89 @@ def blocks(results: dict, meta: dict, scale) -> list:
                          "time s (successes)"],
                [[LABELS.get(k, k), _f(v["success"]), _f(v["collision"]), _f(v["timeout"]),
                  _f(v["path_length"], 2), _f(v["time_s"], 1)] for k, v in r["table"].items()])]
+        values = {k: verdict.agent_success(folder, "boxplot", k, meta["world"]) for k in r["table"]}
+        if values.get("gtrl"):
+            rows = []
+            for k, v in values.items():
+                if k == "gtrl" or v is None:
+                    continue
+                c = stats.compare(values["gtrl"], v)
+                rows.append([LABELS.get(k, k), len(v), _ci(stats.interval(v)),
+                             verdict.fmt(c["effect"], c["ci"]), _p_text(c)])
+            b += [("p", f"Per agent (each agent's success over the whole set; "
+                        f"GTRL {_ci(stats.interval(values['gtrl']))} over "
+                        f"{len(values['gtrl'])} agents), GTRL minus each policy:"),
+                  ("table", ["policy", "agents", "success [95 % CI]", "GTRL − policy [CI]",
+                             "P(GTRL > policy) [CI]"], rows)]
     if "attention" in results:
         r = results["attention"]
         b += [("h", "3. Attention"), ("p", r["definition"])]
         for name, m in r["models"].items():
-            if "scenes" in m:
+            if m.get("scenes"):
                 b.append(("img", f"attention/attention_{name}.png", f"attention {name}"))
         rows = []
         for name, m in r["models"].items():
-            if "gini_per_episode" in m:
+            if "gini_per_episode" in m and name in r["paper"]["gini"]:
                 rows.append([LABELS[name], " / ".join(_f(x) for x in m["gini_per_episode"]),
                              " / ".join(_f(x) for x in r["paper"]["gini"][name]),
                              " / ".join(_f(x) for x in m["shannon_per_episode"]),
                              " / ".join(_f(x) for x in r["paper"]["shannon"][name])])
-        b.append(("table", ["model", "Gini (ours, per episode)", "Gini (paper)",
+        b.append(("table", ["model", "Gini (ours, agent 0, per episode)", "Gini (paper)",
                             "Shannon-Wiener (ours)", "Shannon-Wiener (paper)"], rows))
+        rows = []
+        for name, m in r["models"].items():
+            if "summary" not in m:
+                continue
+            s_ = m["summary"]
+            heads = [m_["gini_per_head"] for m_ in m["per_agent"]]
+            per_head = " / ".join(_f(sum(h[i] for h in heads) / len(heads), 2)
+                                  for i in range(len(heads[0])))
+            rows.append([LABELS[name], m["agents"], _ci(s_["gini_map"]), per_head,
+                         _ci(s_["gini_head_mean"]), _ci(s_["shannon_map"]),
+                         _ci(s_["shannon_head_mean"]), _ci(s_["tv_mirrored"]),
+                         _ci(s_["tv_swapped"])])
+        if rows:
+            b += [("p", "Per agent (mean over its episodes' frames), mean over agents [95 % CI]. "
+                        "Goal sensitivity: TV distance of the head-averaged readout map when the "
+                        "goal is mirrored / swapped with the image held fixed."),
+                  ("table", ["model", "agents", "Gini (map)", "Gini per head", "Gini (head mean)",
+                             "Shannon (map)", "Shannon (head mean)", "TV goal mirrored",
+                             "TV goal swapped"], rows)]
+            for name in r["models"]:
+                if "summary" in r["models"][name]:
+                    b.append(("img", f"attention/goal_swap_{name}.png",
+                              f"{name}: one frame under its own, the mirrored and a swapped goal"))
     if "perturbation" in results:
         r = results["perturbation"]
-        b += [("h", "4. Attention perturbation"), ("img", "perturbation/perturbation_boxplot.png",
-                                                     "perturbation")]
-        b.append(("table", ["perturbation", "success (mean over seeds)"],
-                  [[k, _f(v["summary"]["success"]["mean"])] for k, v in r.get("modes", {}).items()]))
-        if r.get("threshold_never_reached"):
-            b.append(("p", f"No attention weight of the trained GoT-SAC exceeded "
-                           f"{r.get('threshold', 0.995)} (max {_f(r.get('attention', {}).get('max_weight'))}): the paper's "
-                           f"rule changes nothing here, so the relative rule (the strongest weight "
-                           f"of each row scaled to 10 %) is reported separately."))
-        b.append(("p", f"Paper: success fell to {r['paper']['scale_success']:.1%} with the 10 % rule."))
+        b.append(("h", "4. Attention perturbation"))
+        if "policies" in r:
+            from eval.perturbation import LABELS as RULES
+            from eval.study import verdict
+            for name, res in r["policies"].items():
+                fire = res["attention"]
+                b += [("img", f"perturbation/perturbation_boxplot_{name}.png",
+                       f"perturbation {name}"),
+                      ("p", f"{LABELS[name]}, {res['agents']} agent(s), {res['num_seeds']} seeds × "
+                            f"{res['episodes_per_seed']} episodes from seed {res['seed_offset']}. "
+                            f"On its unperturbed episodes the 0.995 rule fires on "
+                            f"{fire['latent_rows_above']} of {fire['latent_rows']} rows that reach "
+                            f"the latent ({fire['latent_fraction_above']:.2%}; all rows "
+                            f"{fire['fraction_above']:.2%}); largest weight "
+                            f"{_f(fire['max_weight'])}; the readout row's largest weight averages "
+                            f"{_f(fire['readout_top1_mean'])} (the relative rule cuts it to 10 % "
+                            f"in every frame)."),
+                      ("table", ["rule", "success (mean over seeds)", "drop vs normal [95 % CI]",
+                                 "same outcomes as normal"],
+                       [[RULES.get(k, k), _f(v["summary"]["success"]["mean"]),
+                         verdict.fmt(v["drop"]["effect"], v["drop"]["ci"]) if k != "none" else "–",
+                         "yes" if v["same_outcomes_as_none"] else "no"]
+                        for k, v in res["modes"].items()])]
+        else:                       # a result of the one-agent stage
+            b.append(("table", ["perturbation", "success (mean over seeds)"],
+                      [[k, _f(v["summary"]["success"]["mean"])]
+                       for k, v in r.get("modes", {}).items()]))
+        b.append(("p", f"Paper: GoT-SAC's success fell to {r['paper']['scale_success']:.1%} with "
+                       f"the 10 % rule."))
     if "complexity" in results:
         r = results["complexity"]
         rows = [[LABELS[k], _f(v["macs_actor"] / 1e6, 2), _f(v["xla_flops_actor"] / 1e6, 2),
@@ -115,7 +223,10 @@ def blocks(results: dict, meta: dict, scale) -> list:
                  _f(v["params_actor"] / 1e6, 3), _f(v["macs_actor"] / 1e6, 2)]
                 for v in r["table"].values()]),
               ("p", f"Fastest (AUC) here: {r['fastest']}; paper: {r['paper_fastest']} converged "
-                    f"fastest and 2 blocks x 4 heads was its chosen trade-off.")]
+                    f"fastest and 2 blocks x 4 heads was its chosen trade-off. "
+                    f"{r['table'][next(iter(r['table']))].get('seeds', '?')} seed(s) per "
+                    f"combination: the ranking of single runs has no CI; the verdict tests the "
+                    f"trend (Spearman ρ of AUC against heads × blocks).")]
     if "generalisation" in results:
         r = results["generalisation"]
         lab = results.get("boxplot", {}).get("table", {})
@@ -180,7 +291,7 @@ def _html(blocks_: list, root) -> str:
 def write_report(study, results: dict, meta: dict):
     """Write report.md and report.html into the study folder; returns the .md path."""
     from gtrl_common.atomic import write_atomic
-    b = blocks(results, meta, study.scale)
+    b = blocks(results, meta, study.scale, study.out)
     md, page = _markdown(b), _html(b, study.out)
     write_atomic(study.out / "report.md", lambda f: f.write(md.encode()))
     write_atomic(study.out / "report.html", lambda f: f.write(page.encode()))

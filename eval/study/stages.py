@@ -180,89 +180,135 @@ def scenes(world: str, grid) -> list[dict]:
 
 def attention(study: Study) -> dict:
     """Readout attention, rollout and flow on fixed scenes; Gini and Shannon-Wiener indices of
-    the readout attention over the frames of fixed evaluation episodes (GoT vs ViT)."""
-    import jax
-    import jax.numpy as jnp
-
+    the readout attention (head-averaged map, per head, head mean) and its goal sensitivity
+    (eval/goal_attention.py) over the frames of fixed evaluation episodes, for every agent of
+    GoT-SAC, ViT-SAC and GTRL."""
     from envs import make_env
-    from eval import attention as att
+    from eval import goal_attention as goal_att
     from eval import protocol
-    from eval.video import record_episodes
+    from eval.study import stats
     from gtrl_jax.networks import make_networks
 
     d = study.stage_dir("attention")
     out = {"definition": ("readout attention: row 0 (goal token / class token) of the last "
-                          "block, averaged over heads, over the patch keys (key 0 dropped), "
-                          "renormalised; Gini = mean absolute difference / (2 mean); "
-                          "Shannon-Wiener H = -sum p ln p (natural log); per frame, averaged "
-                          "over the frames of each episode"),
+                          "block over the patch keys (key 0 dropped), renormalised; 'map' = "
+                          "of the head-averaged map (the figures'), 'per head' = of each "
+                          "head's map, 'head mean' = their mean over heads; Gini = mean "
+                          "absolute difference / (2 mean); Shannon-Wiener H = -sum p ln p "
+                          "(natural log); per frame, averaged over the frames of each episode, "
+                          "then over episodes per agent. Goal sensitivity: the total-variation "
+                          "distance of the head-averaged map when the goal is mirrored "
+                          "(dphi -> -dphi) or swapped with another episode's, the image held "
+                          "fixed (0: the goal does not move the attention; 1: disjoint maps)"),
            "models": {}, "paper": {"gini": PAPER["gini"], "shannon": PAPER["shannon"]}}
-    for name in ("got_sac", "vit_sac"):
-        params, cfg = agents(study.method_run(name))[0]
+    recorders = {}
+    for name in ("got_sac", "vit_sac", "gtrl"):
+        run_agents = agents(study.method_run(name))
+        params, cfg = run_agents[0]
         env = make_env(study.world, cfg.env)
         nets = make_networks(cfg.model, cfg.image_shape)
-        if nets.config.encoder == "vit" and nets.config.vit_pool != "cls":
+        if not goal_att.attentive(nets.config):
             out["models"][name] = {"skipped": "mean-pool ViT has no readout token"}
             continue
         jit = study.jit_options
-        encode = jax.jit(lambda p, o: nets.encode(p, o, return_attention=True), **jit)
-        # one compiled reset for every scene (op by op, a reset is hundreds of tiny programs)
-        reset_to, reset = jax.jit(env.reset_to, **jit), jax.jit(env.reset, **jit)
-        rows, figure_rows = [], []
-        keys = protocol.evaluation_keys(study.world, 1, 3).reshape(-1, 2)
-        for i, scene in enumerate(scenes(study.world, cfg.model.grid)):
-            if scene["pose"]:
-                env.check_episode(scene["pose"], scene["goal"])   # (jit cannot check it)
-                state = reset_to(keys[i], jnp.asarray(scene["pose"]), jnp.asarray(scene["goal"]))
-            else:
-                state = reset(keys[i])
-            obs = jax.tree_util.tree_map(lambda x: x[None], state.obs)
-            _, attn = encode(params, obs)
-            attn = [np.asarray(a[0], np.float64) for a in attn]        # blocks x (heads, T, T)
-            frame = np.asarray(state.obs["image"][..., -cfg.env.channels:])
-            frame = np.repeat(frame, 3, -1) if frame.shape[-1] == 1 else frame
-            goal = np.asarray(state.obs["goal"])
-            readout = att.readout_attention(attn[-1]).mean(0)
-            q = 1 + scene["query"]
-            rollout = att.rollout(attn)[q, 1:]
-            flow = att.attention_flow(attn, output_token=q)[1:]
-            for label, values, query in (("readout token, last block", readout, None),
-                                         (f"rollout from patch {scene['query']}", rollout, scene["query"]),
-                                         (f"flow into patch {scene['query']}", flow, scene["query"])):
-                figure_rows.append({"image": frame, "goal": goal, "values": values,
-                                    "grid": cfg.model.grid, "query_patch": query,
-                                    "title": f"{scene['name']}\n{label}"})
-            rows.append({"scene": scene["name"], "pose": scene["pose"], "goal": scene["goal"],
-                         "query_patch": scene["query"],
-                         "readout_per_block_head": [att.readout_attention(a).tolist() for a in attn]})
-        att.save_attention_grid(figure_rows, d / f"attention_{name}.png")
-        episodes = record_episodes(env, nets, params,
-                                   protocol.evaluation_keys(study.world, 1,
-                                                            study.scale.attention_episodes).reshape(-1, 2),
-                                   cfg.env.max_steps, study.jit_options)
-        gini = [float(np.mean(att.gini(ep["attention"]))) for ep in episodes]
-        shannon = [float(np.mean(att.shannon(ep["attention"]))) for ep in episodes]
-        out["models"][name] = {"scenes": rows, "gini_per_episode": gini,
-                               "shannon_per_episode": shannon,
-                               "frames_per_episode": [len(ep["frames"]) for ep in episodes],
-                               "max_weight": float(max(np.max(ep["attention"]) for ep in episodes))}
+        rows = []
+        if name != "gtrl":          # the scene figures: the paper's pair (GoT-SAC, ViT-SAC)
+            rows = _attention_scenes(study, env, nets, params, cfg, d / f"attention_{name}.png")
+        arch = (cfg.env, nets.config, nets.image_shape)     # GoT-SAC and GTRL share a program
+        if arch not in recorders:
+            recorders[arch] = goal_att.readout_recorder(env, nets, cfg.env.max_steps, jit)
+        keys = protocol.evaluation_keys(study.world, 1,
+                                        max(2, study.scale.attention_episodes)).reshape(-1, 2)
+        per_agent = []
+        for a, (p, _) in enumerate(run_agents):
+            episodes = recorders[arch](p, keys)
+            per_agent.append(goal_att.agent_metrics(episodes))
+            if a == 0:
+                goal_att.goal_figure(episodes[0], cfg.model.grid, d / f"goal_swap_{name}.png",
+                                     title=LABELS[name])
+                first = episodes
+        summary = {key: stats.interval([m[key] for m in per_agent])
+                   for key in ("gini_map", "shannon_map", "gini_head_mean", "shannon_head_mean",
+                               "tv_mirrored", "tv_swapped")}
+        out["models"][name] = {
+            "scenes": rows, "agents": len(per_agent), "per_agent": per_agent, "summary": summary,
+            # agent 0, as the paper's table (one policy, one value per episode)
+            "gini_per_episode": per_agent[0]["gini_per_episode"],
+            "shannon_per_episode": per_agent[0]["shannon_per_episode"],
+            "frames_per_episode": [len(ep["frames"]) for ep in first],
+            "max_weight": float(max(np.max(ep["readout"]) for ep in first if len(ep["readout"])))}
     return out
+
+
+def _attention_scenes(study: Study, env, nets, params, cfg, path) -> list[dict]:
+    """The fixed scenes' readout / rollout / flow figure (one row per map) of one agent;
+    returns the per-scene readout rows (per block and head)."""
+    import jax
+    import jax.numpy as jnp
+
+    from eval import attention as att
+    from eval import protocol
+
+    jit = study.jit_options
+    encode = jax.jit(lambda p, o: nets.encode(p, o, return_attention=True), **jit)
+    # one compiled reset for every scene (op by op, a reset is hundreds of tiny programs)
+    reset_to, reset = jax.jit(env.reset_to, **jit), jax.jit(env.reset, **jit)
+    rows, figure_rows = [], []
+    keys = protocol.evaluation_keys(study.world, 1, 3).reshape(-1, 2)
+    for i, scene in enumerate(scenes(study.world, cfg.model.grid)):
+        if scene["pose"]:
+            env.check_episode(scene["pose"], scene["goal"])   # (jit cannot check it)
+            state = reset_to(keys[i], jnp.asarray(scene["pose"]), jnp.asarray(scene["goal"]))
+        else:
+            state = reset(keys[i])
+        obs = jax.tree_util.tree_map(lambda x: x[None], state.obs)
+        _, attn = encode(params, obs)
+        attn = [np.asarray(a[0], np.float64) for a in attn]        # blocks x (heads, T, T)
+        frame = np.asarray(state.obs["image"][..., -cfg.env.channels:])
+        frame = np.repeat(frame, 3, -1) if frame.shape[-1] == 1 else frame
+        goal = np.asarray(state.obs["goal"])
+        readout = att.readout_attention(attn[-1]).mean(0)
+        q = 1 + scene["query"]
+        rollout = att.rollout(attn)[q, 1:]
+        flow = att.attention_flow(attn, output_token=q)[1:]
+        for label, values, query in (("readout token, last block", readout, None),
+                                     (f"rollout from patch {scene['query']}", rollout, scene["query"]),
+                                     (f"flow into patch {scene['query']}", flow, scene["query"])):
+            figure_rows.append({"image": frame, "goal": goal, "values": values,
+                                "grid": cfg.model.grid, "query_patch": query,
+                                "title": f"{scene['name']}\n{label}"})
+        rows.append({"scene": scene["name"], "pose": scene["pose"], "goal": scene["goal"],
+                     "query_patch": scene["query"],
+                     "readout_per_block_head": [att.readout_attention(a).tolist() for a in attn]})
+    att.save_attention_grid(figure_rows, path)
+    return rows
 
 
 # ---- 4. perturbation ----------------------------------------------------------------------
 
 def perturbation(study: Study) -> dict:
-    """GoT-SAC with its strongest attention weights replaced (eval/perturbation.py)."""
+    """GoT-SAC and GTRL, every agent, with their strongest attention weights replaced
+    (eval/perturbation.py): the paper's absolute rules (weights > 0.995) and the relative one
+    (the readout row's largest weight x 10 %), how often each fires, and the paired success
+    drop per policy with its 95 % CI."""
     from envs import make_env
-    from eval.perturbation import perturbation_boxplot, perturbation_study
+    from eval.perturbation import RELATIVE, perturbation_boxplot, perturbation_study
 
-    params, cfg = agents(study.method_run("got_sac"))[0]
-    env = make_env(study.world, cfg.env)
-    res = perturbation_study(env, cfg.model, cfg.image_shape, params, study.world,
-                             study.scale.perturb_seeds, study.scale.perturb_episodes,
-                             modes=study.scale.perturb_modes, jit_options=study.jit_options)
-    perturbation_boxplot(res, study.stage_dir("perturbation") / "perturbation_boxplot.png")
-    return {**res, "paper": {"scale_success": PAPER["perturb_scale_success"]}}
+    d = study.stage_dir("perturbation")
+    modes = tuple(dict.fromkeys((*study.scale.perturb_modes, RELATIVE)))
+    programs, policies = {}, {}
+    for name in ("got_sac", "gtrl"):
+        run_agents = agents(study.method_run(name))
+        cfg = run_agents[0][1]
+        env = make_env(study.world, cfg.env)
+        res = perturbation_study(env, cfg.model, cfg.image_shape, [p for p, _ in run_agents],
+                                 study.world, study.scale.perturb_seeds,
+                                 study.scale.perturb_episodes, modes=modes,
+                                 jit_options=study.jit_options, programs=programs)
+        perturbation_boxplot(res, d / f"perturbation_boxplot_{name}.png")
+        policies[name] = res
+    return {"policies": policies, "modes": list(modes),
+            "paper": {"policy": "got_sac", "scale_success": PAPER["perturb_scale_success"]}}
 
 
 # ---- 5. complexity ------------------------------------------------------------------------
