@@ -25,9 +25,9 @@ readout row's mean largest weight (what the relative rule cuts). When no weight 
 the threshold, "average" and "scale" are the unperturbed policy by construction and the result
 says `threshold_never_reached: True`.
 
-Every agent of a run is evaluated (the same episodes); the success drop of each rule is the
-paired difference to "none" per evaluation seed, with a 95 % bootstrap CI (the agents as strata:
-the uncertainty of the evaluation, given the trained agents).
+Every agent of a run is evaluated (the same episodes); `success_matrix` gives each rule's
+success per (evaluation seed, agent), from which the study (eval/study/stages.py) takes the
+paired drop against "none" with its bootstrap CI.
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ from gtrl_jax.attention_perturbation import AttentionPerturbation
 from gtrl_jax.networks import make_networks
 
 __all__ = ["perturbation_study", "perturbation_boxplot", "offset_evaluation_keys",
-           "perturbation_for", "firing_stats", "latent_rows", "STUDY_MODES", "RELATIVE"]
+           "perturbation_for", "firing_stats", "latent_rows", "attention_stats", "success_matrix", "STUDY_MODES", "RELATIVE"]
 
 RELATIVE = "readout_top1_scale"     # the relative rule: the readout row's top weight x factor
 STUDY_MODES = ("none", "average", "scale", "top1_scale", RELATIVE)
@@ -94,7 +94,7 @@ def latent_rows(attention):
     return [*attention[:-1], attention[-1][..., :1, :]]
 
 
-def _attention_stats(attention, threshold: float):
+def attention_stats(attention, threshold: float):
     """Per frame (N,): rows (of every block, head and query) whose largest weight exceeds
     `threshold`, the same over the rows that reach the latent (`latent_rows`), the largest
     weight, and the mean over blocks and heads of the readout row's largest weight (what the
@@ -112,7 +112,7 @@ def _unperturbed_rollout(env, nets, params, keys, max_steps: int, threshold: flo
     def policy(state, t):
         latent, attention = nets.encode(params, state.obs, return_attention=True)
         mean, _ = nets.actor(params, latent)       # = nets.deterministic_action's ops
-        return distributions.deterministic_action(mean), _attention_stats(attention, threshold)
+        return distributions.deterministic_action(mean), attention_stats(attention, threshold)
 
     return run_episodes(env, keys, max_steps, policy, record=lambda state, aux: aux)
 
@@ -166,6 +166,12 @@ def _programs(env, model_cfg, image_shape, rules: dict, max_steps: int, threshol
     return programs
 
 
+def success_matrix(result: dict, mode: str) -> np.ndarray:
+    """(evaluation seeds, agents) success rates of one mode of a `perturbation_study` result."""
+    return np.array([[r["success"] for r in a["per_seed"]]
+                     for a in result["modes"][mode]["per_agent"]]).T
+
+
 def _agent_mean_rows(per_agent: list[dict]) -> list[dict]:
     """Per evaluation seed, the mean over agents of the success / collision / time-out rates."""
     rows = []
@@ -186,9 +192,8 @@ def perturbation_study(env, model_cfg, image_shape, params, world: str, num_seed
 
     modes: {mode: {perturbation (the rule's fields, None for "none"), per_seed (the mean over
         agents per seed), summary, per_agent [{per_seed, summary, unfinished_episodes}],
-        same_outcomes_as_none (every episode of every agent), drop (mode "none" minus this
-        mode, paired by evaluation seed: stats.paired with the agents as strata)}}; "none" is
-        always run (first).
+        same_outcomes_as_none (every episode of every agent)}}; "none" is always run (first).
+        `success_matrix(result, mode)`: its success per (evaluation seed, agent).
     attention: `firing_stats` of the unperturbed rollouts.
     threshold_never_reached: no weight exceeded the threshold, so the threshold rules equal
         "none" by construction (the relative rule, RELATIVE, still cuts the readout's
@@ -196,8 +201,6 @@ def perturbation_study(env, model_cfg, image_shape, params, world: str, num_seed
     `programs`: a dict the caller keeps to share the compiled rollouts between calls on the
     same architecture (filled here on first use).
     """
-    from eval.study import stats as stats_lib
-
     check(model_cfg.encoder in ("got", "vit"),
           f"the perturbation study needs a transformer encoder ('got' or 'vit'), got "
           f"{model_cfg.encoder!r}")
@@ -223,17 +226,13 @@ def perturbation_study(env, model_cfg, image_shape, params, world: str, num_seed
     for mode in modes:
         outs = base if mode == "none" else [fetch(mode, p) for p in agents]
         per_agent = [_summary(o, num_seeds, episodes, dt, seed_offset) for o in outs]
-        success = np.array([[r["success"] for r in a["per_seed"]] for a in per_agent]).T
-        none = np.array([[r["success"] for r in a["per_seed"]]
-                         for a in results["none"]["per_agent"]]).T if mode != "none" else success
         rows = _agent_mean_rows(per_agent)
         results[mode] = {"perturbation": None if rules[mode] is None
                          else dataclasses.asdict(rules[mode]),
                          "per_seed": rows, "summary": protocol.aggregate(rows),
                          "per_agent": per_agent,
                          "same_outcomes_as_none": all(np.array_equal(o["outcome"], b["outcome"])
-                                                      for o, b in zip(outs, base)),
-                         "drop": stats_lib.paired(none, success)}
+                                                      for o, b in zip(outs, base))}
     return {"world": world, "num_seeds": num_seeds, "episodes_per_seed": episodes,
             "seed_offset": seed_offset, "seeds": list(range(seed_offset, seed_offset + num_seeds)),
             "agents": len(agents), "threshold": threshold, "factor": factor, "modes": results,

@@ -76,17 +76,35 @@ def test_smoke_study_end_to_end(tmp_path, capsys):
         assert all(0.0 <= v <= 1.0 for v in row)
     assert "dwa" in results["stages"]["boxplot"]["table"]
     assert set(results["stages"]["loop"]["results"]) == set(t) | {"dwa"}
-    pert = results["stages"]["perturbation"]             # 2 seeds x 3 episodes from seed 20
-    assert pert["seeds"] == [20, 21] and pert["episodes_per_seed"] == 3
-    stats = pert["attention"]
-    assert stats["frames"] >= 3 and 0 < stats["max_weight"] <= 1 and 0 <= stats["fraction_above"] <= 1
-    assert pert["threshold_never_reached"] == (stats["rows_above"] == 0)
-    assert list(pert["modes"]) == ["none", "scale"] + (["top1_scale"] if pert["threshold_never_reached"] else [])
-    for mode, r in pert["modes"].items():
-        assert [row["seed"] for row in r["per_seed"]] == [20, 21]
-        assert 0 <= r["summary"]["success"]["mean"] <= 1
-        if pert["threshold_never_reached"] and mode == "scale":   # nothing above: same decisions
-            assert r["same_outcomes_as_none"]
+    pert = results["stages"]["perturbation"]             # GoT-SAC and GTRL, every agent
+    assert set(pert["policies"]) == {"got_sac", "gtrl"}
+    assert pert["modes"] == ["none", "scale", "readout_top1_scale"]
+    for res in pert["policies"].values():              # 2 seeds x 3 episodes from seed 20
+        assert res["seeds"] == [20, 21] and res["episodes_per_seed"] == 3 and res["agents"] == 2
+        stats = res["attention"]
+        assert stats["frames"] >= 3 and 0 < stats["max_weight"] <= 1
+        assert 0 <= stats["latent_fraction_above"] <= 1 and stats["latent_rows"] < stats["rows"]
+        assert res["threshold_never_reached"] == (stats["rows_above"] == 0)
+        assert list(res["modes"]) == pert["modes"]
+        for mode, r in res["modes"].items():
+            assert [row["seed"] for row in r["per_seed"]] == [20, 21] and len(r["per_agent"]) == 2
+            assert 0 <= r["summary"]["success"]["mean"] <= 1
+            assert r["drop"]["n"] == 2 and r["drop"]["strata"] == 2
+            if mode == "scale" and stats["latent_rows_above"] == 0 and stats["rows_above"] == 0:
+                assert r["same_outcomes_as_none"] and r["drop"]["effect"] == 0
+    # the verdict table heads the report: every claim, each with its verdict
+    assert report.index("Verdict") < report.index("Methods")
+    for claim in ("GoT-SAC learns faster than ViT-SAC", "GTRL has the best final success",
+                  "Gini higher", "cutting the key attention drops success: GoT-SAC",
+                  "heads × blocks", "unseen office", "four-goal loop"):
+        line = next(l for l in report.splitlines() if claim in l)
+        assert any(f"**{v}**" in line for v in ("holds", "does not hold", "inconclusive",
+                                                "not run")), line
+    assert "**not run**" in next(l for l in report.splitlines() if "unseen office" in l)
+    att = results["stages"]["attention"]["models"]
+    for name in ("got_sac", "vit_sac", "gtrl"):
+        assert att[name]["agents"] == 2 and len(att[name]["per_agent"][0]["gini_per_head"]) == 1
+    assert att["vit_sac"]["summary"]["tv_swapped"]["value"] == 0     # its goal joins after
     # the smoke generalisation (the lab, the boxplot's set) reads the boxplot's evaluations
     general = results["stages"]["generalisation"]["table"]["lab"]
     assert not list((out / "generalisation").glob("eval_*.json"))

@@ -292,7 +292,8 @@ def perturbation(study: Study) -> dict:
     (the readout row's largest weight x 10 %), how often each fires, and the paired success
     drop per policy with its 95 % CI."""
     from envs import make_env
-    from eval.perturbation import RELATIVE, perturbation_boxplot, perturbation_study
+    from eval.perturbation import RELATIVE, perturbation_boxplot, perturbation_study, success_matrix
+    from eval.study import stats
 
     d = study.stage_dir("perturbation")
     modes = tuple(dict.fromkeys((*study.scale.perturb_modes, RELATIVE)))
@@ -305,6 +306,8 @@ def perturbation(study: Study) -> dict:
                                  study.world, study.scale.perturb_seeds,
                                  study.scale.perturb_episodes, modes=modes,
                                  jit_options=study.jit_options, programs=programs)
+        for mode, m in res["modes"].items():    # paired by seed, the agents as strata
+            m["drop"] = stats.paired(success_matrix(res, "none"), success_matrix(res, mode))
         perturbation_boxplot(res, d / f"perturbation_boxplot_{name}.png")
         policies[name] = res
     return {"policies": policies, "modes": list(modes),
