@@ -173,12 +173,17 @@ def success_matrix(result: dict, mode: str) -> np.ndarray:
 
 
 def _agent_mean_rows(per_agent: list[dict]) -> list[dict]:
-    """Per evaluation seed, the mean over agents of the success / collision / time-out rates."""
+    """Per evaluation seed, the mean over agents of every per-seed statistic (protocol's rows;
+    path length and time over the agents with a success)."""
     rows = []
     for s, first in enumerate(per_agent[0]["per_seed"]):
-        rows.append({"seed": first["seed"], "episodes": first["episodes"],
-                     **{k: float(np.mean([a["per_seed"][s][k] for a in per_agent]))
-                        for k in ("success", "collision", "timeout")}})
+        row = dict(first)
+        for k, v in first.items():
+            if k not in ("seed", "episodes") and isinstance(v, (int, float)):
+                values = np.array([a["per_seed"][s][k] for a in per_agent], np.float64)
+                row[k] = float(values[np.isfinite(values)].mean()) if np.isfinite(values).any() \
+                    else float("nan")
+        rows.append(row)
     return rows
 
 
@@ -239,9 +244,10 @@ def perturbation_study(env, model_cfg, image_shape, params, world: str, num_seed
             "attention": firing, "threshold_never_reached": firing["rows_above"] == 0}
 
 
-def perturbation_boxplot(results: dict, path) -> Path:
-    """PNG boxplot of per-seed success rate, normal vs each perturbation mode (the paper's
-    figure: median line, star = mean); atomic write. Returns path."""
+def perturbation_boxplot(results: dict, path, label: str = "") -> Path:
+    """PNG boxplot of per-seed success rate (the mean over agents), normal vs each perturbation
+    mode (the paper's figure: median line, star = mean), `label` (the policy) in the title;
+    atomic write. Returns path."""
     from eval.figures import boxplot
 
     modes = list(results.get("modes", {}))
@@ -249,7 +255,8 @@ def perturbation_boxplot(results: dict, path) -> Path:
         raise GTRLError("perturbation_boxplot needs perturbation_study results with 'modes'")
     groups = {LABELS.get(m, m): [row["success"] for row in results["modes"][m]["per_seed"]]
               for m in modes}
-    title = (f"{results.get('num_seeds', '?')} seeds x {results.get('episodes_per_seed', '?')} "
+    title = (f"{label + ': ' if label else ''}{results.get('agents', 1)} agent(s), "
+             f"{results.get('num_seeds', '?')} seeds x {results.get('episodes_per_seed', '?')} "
              f"episodes, threshold {results.get('threshold', '?')}")
     if results.get("threshold_never_reached"):
         title += "\n(no weight exceeded the threshold)"

@@ -308,7 +308,7 @@ def perturbation(study: Study) -> dict:
                                  jit_options=study.jit_options, programs=programs)
         for mode, m in res["modes"].items():    # paired by seed, the agents as strata
             m["drop"] = stats.paired(success_matrix(res, "none"), success_matrix(res, mode))
-        perturbation_boxplot(res, d / f"perturbation_boxplot_{name}.png")
+        perturbation_boxplot(res, d / f"perturbation_boxplot_{name}.png", LABELS[name])
         policies[name] = res
     return {"policies": policies, "modes": list(modes),
             "paper": {"policy": "got_sac", "scale_success": PAPER["perturb_scale_success"]}}

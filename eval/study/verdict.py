@@ -66,9 +66,12 @@ def _efficiency(results, a, b, claim, paper):
         return _row(claim, paper, stats.INCONCLUSIVE, note="per-seed AUCs not recorded")
     from eval.study.curves import efficiency_ci
     c = efficiency_ci(table[a], table[b])
+    note = f"P({LABELS[a]} > {LABELS[b]}) = {_p(c)}"
+    if c["ci"] is None and min(c["n"]) >= 1 and max(c["n"]) >= 2:
+        note += (f"; no CI: {LABELS[b]}'s resampled mean AUC is 0 in over 5 % of the "
+                 f"resamples (the ratio is undefined there)")
     return _row(claim, paper, stats.verdict(c["ci"]), c["effect"], c["ci"], "%",
-                f"AUC ratio − 1, {c['n'][0]} vs {c['n'][1]} seeds",
-                f"P({LABELS[a]} > {LABELS[b]}) = {_p(c)}")
+                f"AUC ratio − 1, {c['n'][0]} vs {c['n'][1]} seeds", note)
 
 
 def _p(c) -> str:
@@ -122,7 +125,8 @@ def _sparsity(results, index: str):
     greater = index == "gini"
     claim = (f"GoT's attention is sparser than ViT's: "
              f"{'Gini higher' if greater else 'Shannon-Wiener lower'}")
-    paper_v = {"gini": (0.892, 0.704), "shannon": (1.004, 1.655)}[index]
+    from eval.study.stages import PAPER
+    paper_v = [sum(PAPER[index][m]) / len(PAPER[index][m]) for m in ("got_sac", "vit_sac")]
     paper = f"GoT-SAC {paper_v[0]:.3f} vs ViT-SAC {paper_v[1]:.3f} ({paper_v[0] - paper_v[1]:+.3f})"
     if "attention" not in results:
         return _not_run(claim, paper, "attention")
