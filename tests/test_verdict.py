@@ -201,3 +201,12 @@ def test_perturbation_rows_say_when_the_rule_never_fires():
     assert absolute["paper"].startswith("GoT-SAC success fell to 62.5")
     relative = row(rows, "cutting the key attention drops success: GoT-SAC, readout top-1")
     assert relative["verdict"] == stats.HOLDS and relative["effect"] == 0.3
+
+
+def test_best_final_success_without_per_agent_files_pairs_the_evaluation_seeds():
+    per_seed = {"gtrl": [0.9, 0.8, 0.85, 0.95], "got_sac": [0.5, 0.4, 0.45, 0.55],
+                "vit_sac": [0.3] * 4, "convnet_sac": [0.85, 0.75, 0.8, 0.9], "cil": [0.2] * 4}
+    r = row(verdict.claims({"boxplot": {"per_seed_success": per_seed}}), "GTRL has the best")
+    # vs ConvNet-SAC the difference is +0.05 on every seed: paired, a point CI that excludes 0
+    assert r["verdict"] == stats.HOLDS and r["ci"] == pytest.approx([0.05, 0.05])
+    assert "evaluation seeds" in r["basis"]

@@ -94,11 +94,13 @@ def agent_success(folder, stage: str, name: str, world: str):
         return None
 
 
-def _beats_each(values: dict, champion: str, rivals, claim, paper, basis) -> dict:
-    """`champion` vs each rival (difference of mean success, independent samples)."""
+def _beats_each(values: dict, champion: str, rivals, claim, paper, basis,
+                compare=stats.compare) -> dict:
+    """`champion` vs each rival (difference of mean success; `compare`: independent samples,
+    or stats.paired for values paired by evaluation seed)."""
     if values.get(champion) is None:
         return _row(claim, paper, stats.INCONCLUSIVE, note=f"no per-agent values of {champion}")
-    comps = {r: stats.compare(values[champion], values[r]) for r in rivals
+    comps = {r: compare(values[champion], values[r]) for r in rivals
              if values.get(r) is not None}
     if not comps:
         return _row(claim, paper, stats.INCONCLUSIVE, note="no rival evaluated")
@@ -118,6 +120,14 @@ def _final_success(results, folder, world):
     if "boxplot" not in results:
         return _not_run(claim, paper, "boxplot")
     values = {n: agent_success(folder, "boxplot", n, world) for n in ("gtrl", *BASELINES)}
+    if values["gtrl"] is None and "per_seed_success" in results["boxplot"]:
+        # a folder without its per-agent evaluations: the agent means per evaluation seed,
+        # paired by seed (the same start / goal sets for every policy)
+        per_seed = results["boxplot"]["per_seed_success"]
+        return _beats_each({n: per_seed.get(n) for n in ("gtrl", *BASELINES)}, "gtrl",
+                           BASELINES, claim, paper, "replicates: evaluation seeds (agent means, "
+                           "paired; the per-agent evaluations are not in the folder)",
+                           compare=stats.paired)
     return _beats_each(values, "gtrl", BASELINES, claim, paper, "replicates: agents")
 
 
