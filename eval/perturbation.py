@@ -217,8 +217,8 @@ def perturbation_study(env, model_cfg, image_shape, params, world: str, num_seed
     keys = offset_evaluation_keys(world, num_seeds, episodes, seed_offset).reshape(-1, 2)
     if programs is None:
         programs = {}
-    key = (model_cfg, tuple(image_shape), tuple(modes), threshold, factor, max_steps,
-           repr(jit_options))
+    key = (env.world, env.config, model_cfg, tuple(image_shape), tuple(modes), threshold,
+           factor, repr(jit_options))
     if key not in programs:
         programs[key] = _programs(env, model_cfg, image_shape, rules, max_steps, threshold,
                                   jit_options)

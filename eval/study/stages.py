@@ -219,14 +219,11 @@ def attention(study: Study) -> dict:
             recorders[arch] = goal_att.readout_recorder(env, nets, cfg.env.max_steps, jit)
         keys = protocol.evaluation_keys(study.world, 1,
                                         max(2, study.scale.attention_episodes)).reshape(-1, 2)
-        per_agent = []
-        for a, (p, _) in enumerate(run_agents):
-            episodes = recorders[arch](p, keys)
-            per_agent.append(goal_att.agent_metrics(episodes))
-            if a == 0:
-                goal_att.goal_figure(episodes[0], cfg.model.grid, d / f"goal_swap_{name}.png",
-                                     title=LABELS[name])
-                first = episodes
+        recorded = [recorders[arch](p, keys) for p, _ in run_agents]   # per agent, episodes
+        per_agent = [goal_att.agent_metrics(episodes) for episodes in recorded]
+        first = recorded[0]
+        goal_att.goal_figure(first[0], cfg.model.grid, d / f"goal_swap_{name}.png",
+                             title=LABELS[name])
         summary = {key: stats.interval([m[key] for m in per_agent])
                    for key in ("gini_map", "shannon_map", "gini_head_mean", "shannon_head_mean",
                                "tv_mirrored", "tv_swapped")}
