@@ -210,3 +210,11 @@ def test_best_final_success_without_per_agent_files_pairs_the_evaluation_seeds()
     # vs ConvNet-SAC the difference is +0.05 on every seed: paired, a point CI that excludes 0
     assert r["verdict"] == stats.HOLDS and r["ci"] == pytest.approx([0.05, 0.05])
     assert "evaluation seeds" in r["basis"]
+
+
+def test_performance_profile_by_hand():
+    scores = {"a": [[0.2, 0.6], [0.4, 0.8]], "b": [[1.0, 1.0], [1.0, 1.0]]}
+    p = stats.performance_profile(scores, [0.0, 0.5, 0.9])
+    np.testing.assert_allclose(p["a"]["profile"], [1.0, 0.5, 0.0])   # fraction of runs > tau
+    np.testing.assert_allclose(p["b"]["profile"], [1.0, 1.0, 1.0])
+    assert p["a"]["ci"].shape == (2, 3) and np.all(p["a"]["ci"][0] <= p["a"]["profile"] + 1e-12)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import html
 import math
+import pathlib
 
 from eval.study.core import LABELS
 
@@ -113,6 +114,8 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
                          "time s (successes)"],
                [[LABELS.get(k, k), _f(v["success"]), _f(v["collision"]), _f(v["timeout"]),
                  _f(v["path_length"], 2), _f(v["time_s"], 1)] for k, v in r["table"].items()])]
+        if folder is not None and (pathlib.Path(folder) / PROFILE).is_file():
+            b.append(("img", PROFILE, "performance profile"))
         values = {k: verdict.agent_success(folder, "boxplot", k, meta["world"]) for k in r["table"]}
         if values.get("gtrl"):
             rows = []
@@ -235,13 +238,27 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
         b += [("h", "7. Generalisation (trained in the lab, unchanged)"),
               ("table", ["policy", f"{r['trained_in']} (boxplot set)", *worlds],
                [[LABELS.get(n, n), _f(lab.get(n, {}).get("success")),
-                 *[_f(r["table"][w].get(n, {}).get("success")) for w in worlds]] for n in names]),
-              ("p", f"Success rates; {r['seeds']} seeds x {r['episodes']} episodes per world.")]
+                 *[_general_cell(folder, results, w, n) for w in worlds]] for n in names]),
+              ("p", f"Success rates; {r['seeds']} seeds x {r['episodes']} episodes per world; "
+                    f"[95 % CI] over the agents where their evaluations are kept.")]
     if "loop" in results:
         r = results["loop"]
         b += [("h", "8. Four-goal loop in the office"), ("img", "loop/loop_trajectories.png", "loop"),
               ("p", r["table_markdown"])]
     return b
+
+
+def _general_cell(folder, results: dict, world: str, name: str) -> str:
+    """A generalisation success: the mean over agents [95 % CI] where the per-agent
+    evaluations are kept (the boxplot's for its own set), else the stage's mean."""
+    from eval.study import stats, verdict
+    r, sc = results["generalisation"], None
+    for stage in ("generalisation", "boxplot"):
+        values = verdict.agent_success(folder, stage, name, world)
+        if values is not None and len(values) > 1:
+            sc = stats.interval(values)
+            break
+    return _ci(sc) if sc else _f(r["table"][world].get(name, {}).get("success"))
 
 
 def _markdown(blocks_: list) -> str:
@@ -288,9 +305,48 @@ def _html(blocks_: list, root) -> str:
     return "\n".join(parts)
 
 
+PROFILE = "boxplot/performance_profile.png"
+
+
+def performance_profile_figure(folder, world: str, names) -> bool:
+    """rliable's performance profile of the boxplot's policies (the fraction of (agent,
+    evaluation seed) success rates above each tau, 95 % CI bands) into DIR/PROFILE, from the
+    boxplot's kept per-agent evaluations; False when there are none."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from eval.figures import save_figure
+    from eval.study import stats, verdict
+
+    scores = {n: verdict.agent_seed_success(folder, "boxplot", n, world) for n in names}
+    scores = {n: np.asarray(v, float) for n, v in scores.items() if v}
+    if not scores:
+        return False
+    taus = np.linspace(0, 1, 41)
+    profiles = stats.performance_profile(scores, taus)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for i, (name, p) in enumerate(profiles.items()):
+        ax.plot(taus, p["profile"], color=f"C{i}", label=LABELS.get(name, name))
+        ax.fill_between(taus, p["ci"][0], p["ci"][1], color=f"C{i}", alpha=0.2)
+    ax.set_xlabel("success rate τ (per agent and evaluation seed)")
+    ax.set_ylabel("fraction of runs with success > τ")
+    ax.set_title("performance profile (rliable), 95 % bootstrap CI bands", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, pathlib.Path(folder) / PROFILE)
+    plt.close(fig)
+    return True
+
+
 def write_report(study, results: dict, meta: dict):
-    """Write report.md and report.html into the study folder; returns the .md path."""
+    """Write report.md and report.html into the study folder (with the performance profile
+    figure); returns the .md path."""
     from gtrl_common.atomic import write_atomic
+    if "boxplot" in results:
+        performance_profile_figure(study.out, meta["world"], list(results["boxplot"]["table"]))
     b = blocks(results, meta, study.scale, study.out)
     md, page = _markdown(b), _html(b, study.out)
     write_atomic(study.out / "report.md", lambda f: f.write(md.encode()))

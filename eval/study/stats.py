@@ -14,6 +14,8 @@ Every estimate here is a point value with a 95 % percentile bootstrap confidence
   within each stratum (rliable's stratified bootstrap: strata = the trained agents, fixed);
 - `curve_band(values)`: per point of a learning curve the mean over seeds and its CI (the
   seeds resampled per point: rliable's practice for sample-efficiency curves);
+- `performance_profile(scores, taus)`: rliable's score distribution, the fraction of runs
+  (x tasks) scoring above each threshold, with CIs;
 - `rank_correlation(x, y)`: Spearman's rho with rows (x, y) resampled together (arch's
   IIDBootstrap, the library rliable is built on).
 
@@ -188,6 +190,18 @@ def _quiet_nan_mean():
         yield
 
 
+def performance_profile(scores: dict, taus, reps: int = REPS, seed: int = SEED) -> dict:
+    """rliable's performance profile (score distribution): per name, the fraction of its
+    (run, task) scores above each tau, with 95 % CIs (runs resampled per task).
+    scores: {name: (runs, tasks) array}; returns {name: {"profile" (K,), "ci" (2, K)}}."""
+    from rliable import library
+    taus = np.asarray(taus, np.float64)
+    with _seeded(seed):
+        profiles, cis = library.create_performance_profile(
+            {k: np.asarray(v, np.float64) for k, v in scores.items()}, taus, reps=reps)
+    return {k: {"profile": np.asarray(profiles[k]), "ci": np.asarray(cis[k])} for k in profiles}
+
+
 def rank_correlation(x, y, reps: int = REPS, seed: int = SEED) -> dict:
     """Spearman's rho of paired (x, y) with a bootstrap CI (pairs resampled together);
     {"effect", "ci", "n"}; no CI below 4 pairs or where resamples are constant."""
@@ -234,5 +248,6 @@ def all_of(verdicts: list[str]) -> str:
     return HOLDS if all(v == HOLDS for v in verdicts) else INCONCLUSIVE
 
 
-__all__ = ["interval", "iqm", "compare", "paired", "curve_band", "rank_correlation", "verdict",
+__all__ = ["interval", "iqm", "compare", "paired", "curve_band", "performance_profile",
+           "rank_correlation", "verdict",
            "all_of", "HOLDS", "FAILS", "INCONCLUSIVE", "NOT_RUN", "CONFIDENCE", "REPS"]

@@ -94,6 +94,19 @@ def agent_success(folder, stage: str, name: str, world: str):
         return None
 
 
+def agent_seed_success(folder, stage: str, name: str, world: str):
+    """(agents, evaluation seeds) success rates from a stage's kept evaluations, or None."""
+    from eval.study.stages import _tag
+    if folder is None:
+        return None
+    path = pathlib.Path(folder) / stage / f"eval_{name}_{_tag(world)}.json"
+    try:
+        return [[row["success"] for row in a["per_seed"]]
+                for a in json.loads(path.read_text())["agents"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def _beats_each(values: dict, champion: str, rivals, claim, paper, basis,
                 compare=stats.compare) -> dict:
     """`champion` vs each rival (difference of mean success; `compare`: independent samples,
@@ -283,4 +296,4 @@ def table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
                      f"**{r['verdict']}**", r["basis"], r["note"]] for r in rows]
 
 
-__all__ = ["claims", "table", "fmt", "agent_success", "RULE"]
+__all__ = ["claims", "table", "fmt", "agent_success", "agent_seed_success", "RULE"]
