@@ -95,11 +95,9 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
                             ("gtrl", "got_sac", "(faster, no number)")):
             if "auc_per_seed" in t[a] and "auc_per_seed" in t[c]:
                 e = efficiency_ci(t[a], t[c])
-                p = e["p_improvement_ci"]
                 rows.append([f"{LABELS[a]} vs {LABELS[c]}", _pct(e["effect"]) + (
-                    f" [{e['ci'][0]:+.0f}, {e['ci'][1]:+.0f}]" if e["ci"] else ""),
-                    f"{e['p_improvement']:.2f}" + (f" [{p[0]:.2f}, {p[1]:.2f}]" if p else ""),
-                    paper])
+                    f" [{e['ci'][0]:+.0f}, {e['ci'][1]:+.0f}]" if e["ci"] else " (no CI)"),
+                    _p_text(e), paper])
             else:
                 rows.append([f"{LABELS[a]} vs {LABELS[c]}",
                              _pct(efficiency(t[a], t[c])), "–", paper])
