@@ -17,6 +17,12 @@ into RUN/checkpoints/<chunk>/gtrl-checksums.json, and a restore first re-hashes 
 reads (the item's and the metadata's): a changed byte gives the same clear "corrupt" error as a
 truncated file, naming the next older checkpoint to fall back to.
 
+The checksum file seals a checkpoint: one without it (a process killed between orbax's commit
+and the checksum write, or the file removed) cannot be verified and is not used. Loading the
+newest checkpoint then falls back to the newest sealed one, saying so; a run that resumes moves
+the unsealed folders to RUN/untrusted-checkpoints/ (kept, never deleted) so that its own saves
+of those chunks do not collide with them.
+
 Every failure to load (missing, corrupt, written by a different config or code) raises one
 GTRLError that says what to do.
 """
@@ -37,13 +43,34 @@ class NoCheckpoint(GTRLError):
     """A run folder without a finished checkpoint (the run stopped before its first save)."""
 
 
-def finished_checkpoints(run_dir) -> list[int]:
-    """Chunk numbers of the finished checkpoints of a run folder, oldest first, without opening
-    orbax (its unfinished saves are temporary folders whose names are not plain numbers)."""
+def _step_folders(run_dir) -> list[pathlib.Path]:
+    """Committed orbax step folders (plain numbers; unfinished saves are temporary folders)."""
     folder = pathlib.Path(run_dir) / "checkpoints"
     if not folder.is_dir():
         return []
-    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
+    return [p for p in folder.iterdir() if p.is_dir() and p.name.isdigit()]
+
+
+def finished_checkpoints(run_dir) -> list[int]:
+    """Chunk numbers of the finished (committed and sealed by their checksum file) checkpoints
+    of a run folder, oldest first, without opening orbax."""
+    return sorted(int(p.name) for p in _step_folders(run_dir) if (p / CHECKSUMS).is_file())
+
+
+def unsealed_checkpoints(run_dir) -> list[int]:
+    """Chunk numbers of committed checkpoints without their checksum file (not trusted)."""
+    return sorted(int(p.name) for p in _step_folders(run_dir) if not (p / CHECKSUMS).is_file())
+
+
+def recovery_hint(run_dir) -> str:
+    """What to do after a failure in `run_dir`: resume from its newest finished checkpoint, or,
+    when it has none, start afresh in it (which `gtrl train` accepts for such a folder)."""
+    done = finished_checkpoints(run_dir)
+    if done:
+        return (f"checkpoint {done[-1]} is intact: continue with `gtrl train --out {run_dir} "
+                f"--resume`")
+    return (f"no checkpoint was saved yet: run the same `gtrl train` command again (without "
+            f"--resume) to start afresh in {run_dir}")
 
 
 def _require_space(directory: pathlib.Path, nbytes: int) -> None:
@@ -57,23 +84,33 @@ def _require_space(directory: pathlib.Path, nbytes: int) -> None:
     need = int(nbytes * 1.05) + (4 << 20)      # arrays + orbax/tensorstore bookkeeping
     if free < need:
         raise OSError(errno.ENOSPC, f"no space left for a checkpoint of {need / 1e6:.0f} MB on "
-                                    f"{folder} ({free / 1e6:.0f} MB free): free some space, then "
-                                    f"resume from the newest checkpoint, which is intact")
+                                    f"{folder} ({free / 1e6:.0f} MB free): free some space; "
+                                    f"{recovery_hint(directory.parent)}")
 
 
 class _quiet_worker_errors:
     """Capture what orbax's worker threads print to stderr (tracebacks, absl ERROR lines) while
-    a save runs: the failure is reported once, by `_save_error`."""
+    a save runs: the failure is reported once, by `_save_error`. absl's records go to a handler
+    of their own: the root logger's handler (logging.basicConfig, set up by a dependency) holds
+    the real stderr, which redirecting sys.stderr does not reach."""
 
     def __enter__(self):
         import contextlib
         import io
+        import logging
         self._buffer = io.StringIO()
         self._redirect = contextlib.redirect_stderr(self._buffer)
         self._redirect.__enter__()
+        self._logger = logging.getLogger("absl")
+        self._handler = logging.StreamHandler(self._buffer)
+        self._propagate = self._logger.propagate
+        self._logger.addHandler(self._handler)
+        self._logger.propagate = False
         return self._buffer
 
     def __exit__(self, *exc):
+        self._logger.removeHandler(self._handler)
+        self._logger.propagate = self._propagate
         self._redirect.__exit__(*exc)
 
 
@@ -91,8 +128,8 @@ def _save_error(where: pathlib.Path, error: Exception, noise: str) -> OSError:
     code = re.search(r"os_error_code='(\d+)'|\[Errno (\d+)\]", text)
     number = int(next(g for g in code.groups() if g)) if code else errno.EIO
     reason = os.strerror(number) if code else f"{type(error).__name__}: {str(error)[:200]}"
-    return OSError(number, f"saving checkpoint {where} failed ({reason}); nothing of it was kept "
-                           f"and the previous checkpoint is intact")
+    return OSError(number, f"saving checkpoint {where} failed ({reason}); nothing of it was "
+                           f"kept; {recovery_hint(where.parent.parent)}")
 
 
 def _digest(path: pathlib.Path) -> str:
@@ -113,11 +150,11 @@ def write_checksums(step_dir: pathlib.Path) -> None:
 
 def verify_checksums(step_dir: pathlib.Path, items: tuple[str, ...]) -> str | None:
     """None if every recorded file below `items` (sub-folders of the checkpoint) still has its
-    checksum, else what differs. Checkpoints written before checksums existed pass."""
+    checksum, else what differs (a missing checksum file too: the checkpoint is unsealed)."""
     import json
     path = step_dir / CHECKSUMS
     if not path.is_file():
-        return None
+        return f"it has no {CHECKSUMS} (unsealed)"
     try:
         sums = json.loads(path.read_text())
     except (OSError, ValueError) as e:
@@ -134,7 +171,8 @@ def verify_checksums(step_dir: pathlib.Path, items: tuple[str, ...]) -> str | No
 
 
 # Config fields that may differ between a checkpoint and the run that resumes it.
-RESUMABLE_CHANGES = ("total_steps", "checkpoint_every", "keep_checkpoints", "progress")
+RESUMABLE_CHANGES = ("total_steps", "checkpoint_every", "keep_checkpoints", "progress",
+                     "eval_every", "eval_seeds", "eval_episodes", "stop_at_success")
 
 
 def _manager(directory: pathlib.Path, keep: int | None, read_only: bool = False):
@@ -162,12 +200,15 @@ class Checkpoints:
 
     def __init__(self, run_dir: str | os.PathLike, keep: int = 3, read_only: bool = False):
         self.directory = pathlib.Path(run_dir) / "checkpoints"
+        self._warned: set[int] = set()
         if read_only and not self.directory.is_dir():
             if (pathlib.Path(run_dir) / "config.json").is_file():
                 raise NoCheckpoint(f"{run_dir} has no finished checkpoint: its run stopped "
                                    f"before the first one was saved")
             raise GTRLError(f"{run_dir} has no checkpoints/ folder: is it a run folder written "
                             f"by `gtrl train`?")
+        if not read_only:
+            set_aside_unsealed(run_dir)
         self._mngr = _manager(self.directory, None if read_only else keep, read_only)
 
     def __enter__(self):
@@ -177,8 +218,9 @@ class Checkpoints:
         self.close()
 
     def steps(self) -> list[int]:
-        """Chunk numbers of the finished checkpoints, oldest first."""
-        return sorted(self._mngr.all_steps())
+        """Chunk numbers of the finished (sealed) checkpoints, oldest first."""
+        return [s for s in sorted(self._mngr.all_steps())
+                if (self.directory / str(s) / CHECKSUMS).is_file()]
 
     def latest(self) -> int | None:
         steps = self.steps()
@@ -188,8 +230,9 @@ class Checkpoints:
         """Save `state` (any pytree of arrays) as checkpoint `chunk`, plus `params` if given.
 
         A disk too small for it is found before orbax writes anything (OSError ENOSPC, one
-        line); any other failure of the save leaves no partial folder and raises one OSError,
-        with orbax's worker-thread tracebacks kept off the terminal."""
+        line); any other failure of the save (the checksum file's too) leaves no partial folder
+        and raises one OSError, with orbax's worker-thread tracebacks kept off the terminal;
+        its message says how to go on (checkpoint.recovery_hint)."""
         import orbax.checkpoint as ocp
         nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves((state, params)))
         _require_space(self.directory, nbytes)
@@ -205,7 +248,12 @@ class Checkpoints:
             except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
                 _remove_partial(self.directory, chunk)
                 raise _save_error(self.directory / str(chunk), e, noise.getvalue()) from None
-        write_checksums(self.directory / str(chunk))
+        try:
+            write_checksums(self.directory / str(chunk))
+        except OSError as e:    # an unsealed checkpoint would not be used: do not leave one
+            import shutil
+            shutil.rmtree(self.directory / str(chunk), ignore_errors=True)
+            raise _save_error(self.directory / str(chunk), e, "") from None
 
     def _verify(self, chunk: int, items: tuple[str, ...]) -> None:
         problem = verify_checksums(self.directory / str(chunk), items + ("meta",))
@@ -287,10 +335,26 @@ class Checkpoints:
 
     def _pick(self, chunk):
         steps = self.steps()
+        unsealed = [s for s in sorted(self._mngr.all_steps()) if s not in steps]
+        if chunk in unsealed:
+            raise GTRLError(f"checkpoint {self.directory / str(chunk)} {_UNSEALED}; "
+                            + (f"use checkpoint {steps[-1]}" if steps else
+                               "no sealed checkpoint is left"))
         if not steps:
+            if unsealed:
+                raise NoCheckpoint(f"{self.directory.parent} has no finished checkpoint: "
+                                   f"checkpoint {unsealed[-1]} {_UNSEALED}; "
+                                   f"{recovery_hint(self.directory.parent)}")
             raise NoCheckpoint(f"{self.directory.parent} has no finished checkpoint: its run "
                                f"stopped before the first one was saved")
         if chunk is None:
+            newer = [s for s in unsealed if s > steps[-1]]
+            if newer and newer[-1] not in self._warned:
+                import sys
+                self._warned.add(newer[-1])
+                print(f"gtrl: warning: checkpoint {self.directory / str(newer[-1])} "
+                      f"{_UNSEALED}; using checkpoint {steps[-1]}, the newest sealed one",
+                      file=sys.stderr)
             return steps[-1]
         if chunk not in steps:
             raise GTRLError(f"no checkpoint {chunk} in {self.directory}; have {steps}")
@@ -298,6 +362,30 @@ class Checkpoints:
 
     def close(self):
         self._mngr.close()
+
+
+_UNSEALED = (f"has no {CHECKSUMS} (its save was cut off before the checksums were written, "
+             f"or the file was removed): it cannot be verified and is not used")
+
+
+def set_aside_unsealed(run_dir) -> list[pathlib.Path]:
+    """Move the unsealed checkpoints of a run folder to RUN/untrusted-checkpoints/<chunk> (a
+    resumed run saves those chunks anew); returns where they went."""
+    import shutil
+    import sys
+    moved = []
+    for chunk in unsealed_checkpoints(run_dir):
+        source = pathlib.Path(run_dir) / "checkpoints" / str(chunk)
+        aside = pathlib.Path(run_dir) / "untrusted-checkpoints"
+        target, n = aside / str(chunk), 1
+        while target.exists():          # an earlier one of the same chunk stays too
+            target, n = aside / f"{chunk}.{n}", n + 1
+        aside.mkdir(exist_ok=True)
+        shutil.move(source, target)
+        print(f"gtrl: warning: checkpoint {source} {_UNSEALED}: moved it to {target}",
+              file=sys.stderr)
+        moved.append(target)
+    return moved
 
 
 def config_mismatch(saved: dict, current: dict, prefix: str = "") -> list[str]:

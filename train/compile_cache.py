@@ -31,5 +31,54 @@ def enable() -> pathlib.Path | None:
     except OSError:                     # a read-only home: compile as before, uncached
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
+    # A cache entry that cannot be written (full disk, `ulimit -f`) or read back (a truncated
+    # one) only costs a compile: not worth a warning on every run's terminal.
+    import warnings
+    warnings.filterwarnings("ignore", message="Error (writing|reading) persistent compilation "
+                                              "cache entry")
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return folder
+
+
+# The first chunk's wall time (compile + run) per program, for the "compiling ... (≈ N s)" line
+# of the next run with the same program: a small JSON file next to the cache.
+FIRST_CHUNK_TIMES = "gtrl-first-chunk-seconds.json"
+
+
+def _times_file() -> pathlib.Path | None:
+    folder = cache_dir()
+    return None if folder is None else folder / FIRST_CHUNK_TIMES
+
+
+def _read_times() -> dict:
+    import json
+    path = _times_file()
+    try:
+        times = json.loads(path.read_text()) if path is not None else {}
+    except (OSError, ValueError):       # missing or damaged: no estimate, nothing worse
+        return {}
+    return times if isinstance(times, dict) else {}
+
+
+def first_chunk_estimate(program: str) -> float | None:
+    """Seconds the first chunk of `program` (a key, e.g. loop.program_key + the backend) took
+    last time, or None."""
+    value = _read_times().get(program)
+    return float(value) if isinstance(value, (int, float)) and value > 0 else None
+
+
+def record_first_chunk(program: str, seconds: float) -> None:
+    """Remember the first chunk's seconds for the next run of `program` (best effort)."""
+    import json
+
+    from gtrl_common.atomic import write_atomic
+    path = _times_file()
+    if path is None:
+        return
+    times = _read_times()
+    times[program] = round(float(seconds), 1)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, lambda f: f.write(json.dumps(times, indent=0).encode()))
+    except OSError:                     # a full or read-only disk: only the estimate is lost
+        pass

@@ -326,7 +326,8 @@ def program_key(cfg) -> str:
     import json
     d = cfg.to_dict()
     for name in ("total_steps", "checkpoint_every", "keep_checkpoints", "progress", "seed",
-                 "random_steps", "init_alpha", "actor_delay", "bc_weight", "bc_decay"):
+                 "random_steps", "init_alpha", "actor_delay", "bc_weight", "bc_decay",
+                 "eval_every", "eval_seeds", "eval_episodes", "stop_at_success"):
         d.pop(name, None)      # seed feeds init's keys, the rest Program.schedule: arguments
     if d.get("sweep"):   # with a sweep every agent's rates are arguments (sac.Rates)
         for name in SWEEPABLE:

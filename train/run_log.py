@@ -8,8 +8,14 @@ Files in RUN/:
 - learning_curve.png: mean episode return and success rate vs env steps, mean ± std over seeds
   (over each combination's agents, one line each, for a hyper-parameter sweep).
 - sweep.csv (a sweep only): which agent runs which combination of the swept values.
+- eval_success / eval_return columns (and TensorBoard eval/*): the chunks followed by an
+  evaluation on the fixed set (cfg.eval_every); empty otherwise.
 A chunk whose losses are NaN/inf raises `TrainingDiverged` before anything of it is saved, so
 the last checkpoint stays the last good one.
+
+A resumed run whose metrics.csv is gone rebuilds it from metrics_per_seed.csv (timing columns
+empty); rows that cannot be rebuilt are not pretended: the file goes on from the resumed chunk,
+a warning says which chunks are lost, and RUN/metrics_incomplete.txt records it.
 """
 from __future__ import annotations
 
@@ -26,36 +32,45 @@ LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss")
 COLUMNS = ("chunk", "env_steps", "episodes", "return", "return_std", "success_rate",
            "success_rate_std", "collision_rate", "timeout_rate", "episode_length",
            "critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy",
-           "steps_per_s", "updates_per_s", "wall_s")
+           "steps_per_s", "updates_per_s", "wall_s", "eval_success", "eval_success_std",
+           "eval_return")
 SEED_COLUMNS = ("chunk", "seed", "env_steps", "episodes", "return", "success_rate",
                 "collision_rate", "timeout_rate", "episode_length", "critic_loss",
-                "actor_loss", "alpha_loss", "alpha", "q", "entropy")
+                "actor_loss", "alpha_loss", "alpha", "q", "entropy", "eval_success",
+                "eval_return")
+EVAL_KEYS = ("eval_success", "eval_success_std", "eval_return")
+INCOMPLETE = "metrics_incomplete.txt"
 
 
 class TrainingDiverged(GTRLError):
     """A loss became NaN/inf: training stops; the last checkpoint is the last good state."""
 
 
-def check_finite(chunk: int, metrics: dict, hint: str = "", combos=None) -> None:
+def check_finite(chunk: int, metrics: dict, hint: str = "", combos=None,
+                 has_checkpoint: bool = True) -> None:
     """Raise TrainingDiverged if any seed's loss of this chunk is NaN or inf; `hint` names a
     likelier cause than the learning rates (pre-trained weights, say); `combos`: each agent's
-    sweep combination label (a sweep's run)."""
+    sweep combination label (a sweep's run); `has_checkpoint`: whether the run saved one (else
+    the way on is a fresh start, not a resume)."""
     for key in LOSS_KEYS:
         values = np.asarray(metrics[key], dtype=np.float64)
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
+            then = "resume" if has_checkpoint else \
+                "start afresh in that folder (the same command without --resume)"
             cause = (f"Check them first ({hint}); then lower the learning rates or check the "
                      f"reward scale" if hint else
-                     "Lower the learning rates or check the reward scale, then resume")
+                     f"Lower the learning rates or check the reward scale, then {then}")
             which = ""
             if combos:
                 which = ": " + ", ".join(sorted({combos[i] for i in bad}))
                 cause = ("A resumed run keeps its sweep: start a new run without the diverging "
                          "combination(s) (RUN/sweep.csv lists them)")
+            state = ("the newest checkpoint is the last good state" if has_checkpoint else
+                     "no checkpoint was saved yet")
             raise TrainingDiverged(
                 f"{key} became {values[bad[0]]} in chunk {chunk} (seed(s) {bad.tolist()}{which}); "
-                f"stopped without saving this chunk, the newest checkpoint is the last good "
-                f"state. {cause}")
+                f"stopped without saving this chunk, {state}. {cause}")
 
 
 def per_seed_rows(chunk: int, metrics: dict) -> list[dict]:
@@ -74,7 +89,8 @@ def per_seed_rows(chunk: int, metrics: dict) -> list[dict]:
                      "success_rate": rate["success"][s], "collision_rate": rate["collision"][s],
                      "timeout_rate": rate["timeout"][s], "episode_length": length[s],
                      **{k: m[k][s] for k in ("critic_loss", "actor_loss", "alpha_loss",
-                                             "alpha", "q", "entropy")}})
+                                             "alpha", "q", "entropy")},
+                     "eval_success": math.nan, "eval_return": math.nan})
     return rows
 
 
@@ -133,7 +149,50 @@ def summary_row(rows: list[dict], steps_per_s: float, updates_per_s: float, wall
     out["return_std"] = _nanstd([r["return"] for r in rows])
     out["success_rate_std"] = _nanstd([r["success_rate"] for r in rows])
     out.update(steps_per_s=steps_per_s, updates_per_s=updates_per_s, wall_s=wall_s)
+    evals = [r.get("eval_success", math.nan) for r in rows]
+    out.update(eval_success=_nanmean(evals), eval_success_std=_nanstd(evals),
+               eval_return=_nanmean([r.get("eval_return", math.nan) for r in rows]))
     return out
+
+
+def recover_missing(run_dir, start_chunk: int) -> list[str]:
+    """Before a run resumes at `start_chunk`: rebuild a missing metrics.csv from
+    metrics_per_seed.csv; for rows that are lost (the per-seed file, or both, missing) note
+    them in RUN/metrics_incomplete.txt. Returns the warnings to show."""
+    run_dir = pathlib.Path(run_dir)
+    main, per_seed = run_dir / "metrics.csv", run_dir / "metrics_per_seed.csv"
+    lost = f"chunks 0..{start_chunk - 1}" if start_chunk > 1 else "chunk 0"
+    notes, marks = [], []
+    if not per_seed.exists():
+        notes.append(f"{per_seed} is missing: its rows of {lost} are lost; it goes on from "
+                     f"chunk {start_chunk}")
+        marks.append(f"{per_seed.name}: rows of {lost} lost (the file was missing when the "
+                     f"run resumed at chunk {start_chunk}); tb/ may still hold them")
+    if not main.exists() and per_seed.exists():
+        by_chunk: dict[int, list[dict]] = {}
+        for r in read_csv(per_seed):
+            if r["chunk"] < start_chunk:
+                by_chunk.setdefault(int(r["chunk"]), []).append(
+                    {**r, "chunk": int(r["chunk"]), "env_steps": int(r["env_steps"]),
+                     "episodes": int(r["episodes"])})
+        rows = [summary_row(by_chunk[c], math.nan, math.nan, math.nan) for c in sorted(by_chunk)]
+        tmp = main.with_name(main.name + ".tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+        tmp.replace(main)
+        notes.append(f"{main} was missing: rebuilt its rows of {lost} from {per_seed.name} "
+                     f"(steps_per_s, updates_per_s and wall_s of those rows are empty)")
+    elif not main.exists():
+        notes.append(f"{main} is missing: its rows of {lost} are lost; it goes on from chunk "
+                     f"{start_chunk}")
+        marks.append(f"{main.name}: rows of {lost} lost (the file was missing when the run "
+                     f"resumed at chunk {start_chunk}); tb/ may still hold them")
+    if marks:
+        with (run_dir / INCOMPLETE).open("a") as f:
+            f.write("".join(m + "\n" for m in marks))
+    return notes
 
 
 def _rewrite_upto(path: pathlib.Path, columns, last_chunk: int) -> None:
@@ -175,25 +234,37 @@ class RunLogger:
         self.num_seeds = num_seeds
         self._tb = None
         self._bar = None
+        self._bar_args = None
         self._t0 = time.perf_counter()
         if not enabled:
             return
         self.dir.mkdir(parents=True, exist_ok=True)
+        if start_chunk > 0:
+            import sys
+            for note in recover_missing(self.dir, start_chunk):
+                print(f"gtrl train: warning: {note}", file=sys.stderr)
         _rewrite_upto(self.csv, COLUMNS, start_chunk - 1)
         _rewrite_upto(self.seed_csv, SEED_COLUMNS, start_chunk - 1)
         if tensorboard:
             from tensorboardX import SummaryWriter
             self._tb = SummaryWriter(str(self.dir / "tb"))
-        if progress:
-            from tqdm import tqdm
-            self._bar = tqdm(total=total_steps, initial=start_steps, unit="step",
-                             dynamic_ncols=True, desc="env steps/agent")
+        # the bar appears after the first chunk, not at 0 % with a compile-time ETA
+        self._bar_args = dict(total=total_steps, initial=start_steps) if progress else None
+
+    has_checkpoint = True    # set by the run: whether it saved (or resumed from) a checkpoint
+
+    def check(self, chunk: int, metrics: dict) -> None:
+        """TrainingDiverged if this chunk's losses are not finite (see check_finite)."""
+        check_finite(chunk, metrics, self.diverged_hint, self.combos, self.has_checkpoint)
 
     def log_chunk(self, chunk: int, metrics: dict, steps_this_chunk: int,
-                  updates_this_chunk: int, seconds: float) -> dict:
-        """Check, write and display one chunk; `metrics` maps names to (seeds,) arrays."""
-        check_finite(chunk, metrics, self.diverged_hint, self.combos)
+                  updates_this_chunk: int, seconds: float, evaluation=None) -> dict:
+        """Check, write and display one chunk; `metrics` maps names to (seeds,) arrays;
+        `evaluation`: per agent {"success", "return"} on the fixed set, if one ran."""
+        self.check(chunk, metrics)
         rows = per_seed_rows(chunk, metrics)
+        for row, result in zip(rows, evaluation or ()):
+            row.update(eval_success=float(result["success"]), eval_return=float(result["return"]))
         self.last_rows = rows
         if not self.enabled:
             return summary_row(rows, 0.0, 0.0, 0.0)
@@ -212,16 +283,26 @@ class RunLogger:
             step = summary["env_steps"]
             for key in COLUMNS[2:]:
                 if math.isfinite(summary[key]):
-                    self._tb.add_scalar(f"train/{key}", summary[key], step)
+                    tag = f"eval/{key[5:]}" if key in EVAL_KEYS else f"train/{key}"
+                    self._tb.add_scalar(tag, summary[key], step)
             for r in rows:
-                if math.isfinite(r["return"]):
-                    self._tb.add_scalar(f"seed_{r['seed']}/return", r["return"], step)
+                for key in ("return", "eval_success"):
+                    if math.isfinite(r[key]):
+                        self._tb.add_scalar(f"seed_{r['seed']}/{key}", r[key], step)
             self._tb.flush()
-        if self._bar is not None:
+        if self._bar is None and self._bar_args is not None:
+            from tqdm import tqdm          # starts after this chunk: its rate leaves out compiling
+            args = self._bar_args
+            self._bar = tqdm(total=args["total"], initial=args["initial"] + steps_this_chunk,
+                             unit="step", dynamic_ncols=True, desc="env steps/agent")
+        elif self._bar is not None:
             self._bar.update(steps_this_chunk)
-            self._bar.set_postfix(steps_s=f"{summary['steps_per_s']:.0f}",
-                                  ret=f"{summary['return']:.1f}",
-                                  success=f"{summary['success_rate']:.2f}")
+        if self._bar is not None:
+            shown = dict(steps_s=f"{summary['steps_per_s']:.0f}", ret=f"{summary['return']:.1f}",
+                         success=f"{summary['success_rate']:.2f}")
+            if math.isfinite(summary["eval_success"]):
+                shown["eval"] = f"{summary['eval_success']:.2f}"
+            self._bar.set_postfix(**shown)
         return summary
 
     def close(self):

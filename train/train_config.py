@@ -86,6 +86,14 @@ class TrainConfig:
     """Show a progress bar."""
     fast_compile: bool = False
     """Compile with XLA backend optimisation level 0: about 2x faster compiles, slower steps (tests, tiny CPU runs)."""
+    eval_every: int = 0
+    """Chunks between evaluations on the fixed evaluation set during training (success in metrics.csv and TensorBoard, the best agent kept as RUN/best/); 0 = off."""
+    eval_seeds: int = 5
+    """Evaluation seeds of each evaluation during training (the first ones of `gtrl eval`'s fixed set)."""
+    eval_episodes: int = 10
+    """Episodes per evaluation seed of each evaluation during training."""
+    stop_at_success: typing.Optional[float] = None
+    """Stop the run (with a checkpoint) once an evaluation's success rate, mean over agents, reaches this; None = train to total_steps."""
     sweep: tuple[str, ...] = ()
     """Hyper-parameters that differ between the agents of one vmapped program, NAME=V1,V2,... (NAME: actor_lr, critic_lr, alpha_lr, gamma, tau): the agents run every combination, agent i the (i mod combinations)-th; seeds must be a multiple of the combinations."""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
@@ -95,11 +103,12 @@ class TrainConfig:
 
     def __post_init__(self):
         for name in ("seeds", "num_envs", "total_steps", "chunk_steps", "buffer_size",
-                     "batch_size", "target_every", "keep_checkpoints", "bc_decay"):
+                     "batch_size", "target_every", "keep_checkpoints", "bc_decay", "eval_seeds",
+                     "eval_episodes"):
             value = getattr(self, name)
             check(_is_int(value) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         for name in ("updates_per_step", "learning_starts", "random_steps", "checkpoint_every",
-                     "seed", "actor_delay"):
+                     "seed", "actor_delay", "eval_every"):
             value = getattr(self, name)
             check(_is_int(value) and value >= 0, f"{name} must be an integer >= 0, got {value!r}")
         check(self.chunk_steps % self.num_envs == 0,
@@ -118,6 +127,12 @@ class TrainConfig:
         check(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau!r}")
         check(self.target_entropy is None or math.isfinite(self.target_entropy),
               f"target_entropy must be finite or None, got {self.target_entropy!r}")
+        target = self.stop_at_success
+        check(target is None or (isinstance(target, (int, float)) and not isinstance(target, bool)
+                                 and 0 < target <= 1),
+              f"stop_at_success must be a success rate in (0, 1] or None, got {target!r}")
+        check(target is None or self.eval_every > 0,
+              "stop_at_success needs evaluations during training: set eval_every (chunks)")
         check(isinstance(self.sweep, tuple) and all(isinstance(e, str) for e in self.sweep),
               f"sweep must be a tuple of 'NAME=V1,V2,...' strings, got {self.sweep!r}")
         settings = self.sweep_settings            # parses every value
@@ -167,6 +182,31 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclass_flags.to_dict(self)
+
+
+def describe(cfg: TrainConfig, width: int = 100) -> str:
+    """The resolved config in NAME=value lines: every training field, and the env. and model.
+    fields that differ from their defaults (the run folder's config.json holds them all)."""
+    import json
+    import textwrap
+
+    def text(value):
+        return value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
+
+    d = cfg.to_dict()
+    default = {"env": dataclass_flags.to_dict(EnvConfig()),
+               "model": dataclass_flags.to_dict(ModelConfig())}
+    groups = [("", {k: v for k, v in d.items() if k not in default})]
+    groups += [(f"{part}.", {k: v for k, v in d[part].items() if text(v) != text(default[part][k])})
+               for part in default]
+    parts = []
+    for label, fields in groups:
+        line = " ".join(f"{label}{k}={text(v)}" for k, v in fields.items())
+        if label:
+            line = f"{label}* differing from the defaults: {line or 'none'}"
+        parts.append(textwrap.fill(line, width, initial_indent="  ", subsequent_indent="    ",
+                                   break_on_hyphens=False))
+    return "\n".join(parts)
 
 
 # Fields a sweep may vary between the agents of one program: they reach it as per-agent arrays
@@ -245,6 +285,41 @@ def from_dict(d: dict) -> TrainConfig:
     except TypeError as e:
         raise GTRLError(f"config does not match this version of gtrl ({e}); start a new run "
                         f"folder") from None
+
+
+def from_file(path) -> tuple[TrainConfig, set]:
+    """(TrainConfig, the training fields the file sets) from a JSON file as `gtrl train
+    --print-config` writes it (or a run folder's config.json); fields it leaves out keep their
+    defaults. GTRLError naming what is wrong."""
+    import json
+    where = f"config file {str(path)!r}"
+    try:
+        with open(path, encoding="utf-8") as f:
+            d = json.load(f)
+    except OSError as e:
+        raise GTRLError(f"cannot read {where} ({e.strerror})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise GTRLError(f"{where} is not JSON ({e}); write one with `gtrl train "
+                        f"--print-config ... > FILE`") from None
+    if not isinstance(d, dict):
+        raise GTRLError(f"{where} must hold a JSON object (as --print-config writes it)")
+    d.pop("_preset", None)                    # a run folder's config.json
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    for part, cls in (("env", EnvConfig), ("model", ModelConfig)):
+        if not isinstance(d.get(part, {}), dict):
+            raise GTRLError(f"{where}: {part!r} must be an object of {cls.__name__} fields")
+        fields = {f.name for f in dataclasses.fields(cls)} | (
+            set(_LEGACY_MODEL_FIELDS) if part == "model" else set())
+        unknown = sorted(set(d.get(part, {})) - fields)
+        if unknown:
+            raise GTRLError(f"{where}: unknown {part} field(s) {unknown}")
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise GTRLError(f"{where}: unknown field(s) {unknown}")
+    try:
+        return from_dict(d), set(d) - {"env", "model"}
+    except GTRLError as e:
+        raise GTRLError(f"{where}: {e}") from None
 
 
 def _preset(world: str, env: dict, model: dict, **train) -> TrainConfig:

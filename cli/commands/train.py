@@ -7,6 +7,10 @@
     gtrl train --preset demo --out runs/dr --randomize --env.dr-hue 0.15   # domain randomisation
     gtrl train --preset fast --out runs/lr --seeds 8 --sweep actor_lr=1e-3,3e-4 critic_lr=1e-3,3e-4
         # 4 learning-rate combinations x 2 agents in one vmapped program (RUN/sweep.csv)
+    gtrl train --preset demo --out x --print-config > demo.json   # edit it, then
+    gtrl train --config demo.json --out runs/d --seed 3           # flags override the file
+    gtrl train --preset demo --out runs/e --eval-every 5 --stop-at-success 0.9
+        # evaluate on the fixed set every 5 chunks, keep the best as RUN/best/policy.npz
 
 RUN/ holds config.json (the resolved TrainConfig), metrics.csv, metrics_per_seed.csv, tb/,
 learning_curve.png and checkpoints/ (see train/run.py, train/run_log.py, train/checkpoint.py).
@@ -33,6 +37,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--preset", default=None,
                         help=f"starting configuration: one of {sorted(PRESETS)} (default paper; "
                              f"with --resume the run's own config)")
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="starting configuration from a JSON file as --print-config writes "
+                             "it (or a run's config.json); flags override it; not with --preset")
     parser.add_argument("--out", required=True, help="run folder to create (or to resume)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its newest checkpoint")
@@ -75,6 +82,13 @@ def resolve(args):
     if swept:
         raise GTRLError(f"--{swept[0].replace('_', '-')} and --sweep {swept[0]}=... both set "
                         f"{swept[0]}: keep one (the sweep gives each agent its value)")
+    if out.is_dir() and not getattr(args, "print_config", False):
+        run_lib.RunLock.check(out)      # a folder in use: refused before anything is said
+    config_file = getattr(args, "config", None)
+    if config_file is not None and (args.resume or args.preset is not None):
+        raise GTRLError("--config gives a new run's starting configuration: not with "
+                        + ("--resume (a resumed run keeps its own config.json)" if args.resume
+                           else "--preset (keep one)"))
     if args.resume:
         if args.init:
             raise GTRLError("--init only applies to a new run; --resume continues from the "
@@ -88,22 +102,24 @@ def resolve(args):
         except GTRLError as e:
             raise GTRLError(f"--resume: {e}") from None
     if run_lib.restartable(out):
-        print(f"gtrl train: {out} holds a run that stopped before its first checkpoint; "
-              f"starting afresh in it", file=sys.stderr)
+        logged = run_lib.logged_chunks(out)
+        kept = f" (the {logged} chunk(s) it logged are set aside, not deleted)" if logged else ""
+        print(f"gtrl train: {out} holds a run that stopped before its first checkpoint, so "
+              f"nothing to resume; starting afresh in it{kept}", file=sys.stderr)
     elif out.exists() and (not out.is_dir() or any(out.iterdir())):
-        from train.checkpoint import finished_checkpoints
-        logged = run_lib.logged_chunks(out) if out.is_dir() else 0
-        hint = (f" (it logged {logged} chunk(s) but holds no checkpoint to resume: delete it "
-                f"to start again)" if logged and not finished_checkpoints(out) else "")
-        raise GTRLError(f"--out {out} already exists and is not empty{hint}; pass --resume to "
+        raise GTRLError(f"--out {out} already exists and is not empty; pass --resume to "
                         f"continue that run or choose a new folder")
     if args.init is not None and not os.path.isfile(args.init):
         raise GTRLError(f"--init file {args.init!r} does not exist")
     if args.stop_after is not None and args.stop_after < 1:
         raise GTRLError(f"--stop-after must be >= 1, got {args.stop_after}")
-    cfg = tc.build(tc.preset(args.preset or "paper"), train_kw, env_kw, model_kw)
+    if config_file is not None:
+        base, in_file = tc.from_file(config_file)
+    else:
+        base, in_file = tc.preset(args.preset or "paper"), set()
+    cfg = tc.build(base, train_kw, env_kw, model_kw)
     if args.init is not None:
-        hot = tc.hot_start(cfg, train_kw)
+        hot = tc.hot_start(cfg, {**dict.fromkeys(in_file), **train_kw})
         changed = [f"{k} {getattr(cfg, k)} -> {getattr(hot, k)}" for k in tc.HOT_START
                    if getattr(cfg, k) != getattr(hot, k)]
         if changed and not getattr(args, "print_config", False):
@@ -120,16 +136,35 @@ def run(args) -> int:
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=1))
         return 0
+    import signal
+    if hasattr(signal, "SIGXFSZ"):      # a file-size limit (ulimit -f): a write fails with
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # EFBIG (one error line), no kill
     if args.distributed:
         import jax
         jax.distributed.initialize()
+    evaluator = None
+    if cfg.eval_every:
+        from eval.training_eval import fixed_set_evaluator
+        evaluator = fixed_set_evaluator(cfg)
+    preset = None if args.config is not None else (args.preset or "paper")
     summary = train(cfg, args.out, resume=resume, init_path=args.init,
-                    stop_after=args.stop_after, preset=args.preset or "paper")
+                    stop_after=args.stop_after, preset=preset, evaluator=evaluator)
     if summary and "stopped_by" in summary:
         print(f"gtrl train: {summary['stopped_by']}: stopped after chunk {summary['chunk']} with "
               f"a checkpoint; continue with `gtrl train --out {args.out} --resume`",
               file=sys.stderr)
         return 130
+    if summary and "reached_target" in summary:
+        print(f"gtrl train: evaluation success {summary['eval_success']:.2f} reached "
+              f"--stop-at-success {summary['reached_target']:g} after chunk {summary['chunk']}: "
+              f"stopped with a checkpoint")
+    if cfg.eval_every:
+        from train.run import best_so_far
+        best = best_so_far(args.out)
+        if best is not None:
+            print(f"gtrl train: best policy: {pathlib.Path(args.out) / 'best' / 'policy.npz'} "
+                  f"(chunk {best['chunk']}, agent {best['agent']}, evaluation success "
+                  f"{best['success']:.2f})")
     if summary:
         print(f"gtrl train: {args.out}: {summary['env_steps']} env steps/agent, return "
               f"{summary['return']:.1f} ± {summary['return_std']:.1f}, success "
