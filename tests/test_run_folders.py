@@ -1,5 +1,6 @@
 """Run folders survive what users do to them: a failed start, two processes, Ctrl-C/SIGTERM,
 flipped bytes in a checkpoint, a full disk; every failure is one line, never a traceback."""
+import errno
 import json
 import os
 import pathlib
@@ -12,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from gtrl_common.errors import GTRLError
 from gtrl_jax.runtime import policy_file
 from cli import main as cli
 from train import checkpoint, run, run_log
@@ -54,12 +56,147 @@ def test_a_folder_that_stopped_before_its_first_checkpoint_restarts(tmp_path, ca
     assert cli.main([*SMOKE, "--out", str(out), "--resume"]) == 2
     _one_line(capsys, "without --resume to start it afresh")
     assert cli.main([*SMOKE, "--out", str(out), "--print-config"]) == 0
-    assert "starting afresh" in capsys.readouterr().err
-    # a logged chunk without a checkpoint is not silently thrown away
+    assert "would start afresh in it" in capsys.readouterr().err
+    # logged chunks without a checkpoint (a crash, a full disk before the first save): still
+    # restartable, and what they logged is set aside, not deleted
     (out / "metrics.csv").write_text("chunk,env_steps\n0,100\n")
-    assert not run.restartable(out)
-    assert cli.main([*SMOKE, "--out", str(out), "--print-config"]) == 2
-    _one_line(capsys, "holds no checkpoint to resume")
+    (out / "checkpoints" / "0").mkdir()          # committed by orbax, never sealed
+    assert run.restartable(out)
+    assert cli.main([*SMOKE, "--out", str(out), "--print-config"]) == 0
+    aside = run.set_aside_previous_start(out)
+    assert aside == out / run.PREVIOUS_START
+    assert (aside / "metrics.csv").read_text() == "chunk,env_steps\n0,100\n"
+    assert (aside / "checkpoints" / "0").is_dir() and (aside / "config.json").is_file()
+    assert not (out / "metrics.csv").exists() and not (out / "checkpoints").exists()
+    (out / "metrics.csv").write_text("chunk,env_steps\n0,100\n")
+    assert run.set_aside_previous_start(out) == out / (run.PREVIOUS_START + ".1")   # keeps both
+    assert run.set_aside_previous_start(out) is None                               # nothing left
+
+
+def test_a_folder_in_use_is_refused_before_anything_is_said(tmp_path, capsys):
+    out = _interrupted_folder(tmp_path)        # its first run still compiling, say
+    with run.RunLock(out):
+        assert cli.main([*SMOKE, "--out", str(out)]) == 2
+        err = _one_line(capsys, f"in use by process {os.getpid()}")
+        assert "afresh" not in err
+        assert cli.main([*SMOKE, "--out", str(out), "--resume"]) == 2
+        _one_line(capsys, "in use by")
+    assert cli.main([*SMOKE, "--out", str(out), "--print-config"]) == 0    # the lock is gone
+
+
+@pytest.mark.slow
+def test_a_full_disk_before_the_first_checkpoint_is_no_dead_end(tmp_path, capsys, monkeypatch,
+                                                                 smoke_run_dir):
+    out = tmp_path / "r"
+    argv = [*SMOKE, "--seeds", "2", "--out", str(out)]      # the session's compiled program
+    # the disk fills up while the first checkpoint's checksums are written ...
+    def full(step_dir):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(checkpoint, "write_checksums", full)
+    assert cli.main(argv) == 1
+    err = _one_line(capsys, "No space left on device")
+    assert "intact" not in err and "again (without --resume) to start afresh" in err
+    assert not list((out / "checkpoints").iterdir())       # no unsealed checkpoint left
+    monkeypatch.undo()
+    # ... or is found full by the space check before orbax writes anything
+    monkeypatch.setattr(shutil, "disk_usage",
+                        lambda p: shutil._ntuple_diskusage(10 << 30, 10 << 30, 1 << 20))
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "no space left for a checkpoint" in err and "intact" not in err
+    assert "start afresh" in err.splitlines()[-1] and "Traceback" not in err
+    monkeypatch.undo()
+    # --resume says there is nothing to resume; the same command starts afresh
+    assert cli.main([*SMOKE, "--out", str(out), "--resume"]) == 2
+    _one_line(capsys, "without --resume to start it afresh")
+    assert cli.main(argv) == 0
+    assert checkpoint.finished_checkpoints(out) == [0, 1]
+    assert run_log.read_csv(out / run.PREVIOUS_START / "metrics.csv")[0]["chunk"] == 0
+    assert "starting afresh in it" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_checkpoint_without_its_checksum_file_is_not_used(tmp_path, capsys, smoke_run_dir):
+    out = tmp_path / "r"
+    shutil.copytree(smoke_run_dir["dir"], out)
+    # a kill between orbax's commit and the checksum write leaves this (or the file removed)
+    (out / "checkpoints" / "1" / checkpoint.CHECKSUMS).unlink()
+    assert checkpoint.finished_checkpoints(out) == [0]
+    with pytest.raises(GTRLError, match="cannot be verified and is not used; use checkpoint 0"):
+        checkpoint.Checkpoints(out, read_only=True).restore_params(1)
+    # resume falls back to checkpoint 0 (saying so), redoes chunk 1, keeps the unsealed one
+    assert cli.main(["train", "--out", str(out), "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "not used; using checkpoint 0" in err and "Traceback" not in err
+    assert (out / "untrusted-checkpoints" / "1" / "state").is_dir()
+    assert checkpoint.finished_checkpoints(out) == [0, 1]
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("steps_per_s", "updates_per_s", "wall_s")}
+                          for r in rows]
+    assert strip(run_log.read_csv(out / "metrics.csv")) == \
+        strip(run_log.read_csv(smoke_run_dir["dir"] / "metrics.csv"))     # chunk 1 redone alike
+    # no sealed checkpoint at all: nothing to resume, a fresh start is accepted
+    for step in (out / "checkpoints").iterdir():
+        (step / checkpoint.CHECKSUMS).unlink()
+    assert run.restartable(out)
+    assert cli.main(["train", "--out", str(out), "--resume"]) == 2
+    _one_line(capsys, "without --resume to start it afresh")
+    assert cli.main(["export", "--run", str(out), "--out", str(tmp_path / "p.npz")]) == 2
+    _one_line(capsys, "cannot be verified")
+
+
+@pytest.mark.slow
+def test_resume_never_shortens_a_run_nor_rewrites_its_config(tmp_path, capsys, smoke_run_dir):
+    out = tmp_path / "r"
+    shutil.copytree(smoke_run_dir["dir"], out)
+    before = (out / "config.json").read_text()
+    assert cli.main(["train", "--out", str(out), "--resume", "--total-steps", "100"]) == 2
+    _one_line(capsys, "below what the run in")
+    assert (out / "config.json").read_text() == before
+    assert cli.main(["train", "--out", str(out), "--resume", "--total-steps", "150"]) == 0
+    assert "already finished 2 chunk(s) (200 env steps per agent)" in capsys.readouterr().out
+    assert (out / "config.json").read_text() == before
+
+
+@pytest.mark.slow
+def test_resume_with_metrics_missing_rebuilds_or_says_what_is_lost(tmp_path, capsys,
+                                                                   smoke_run_dir):
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("steps_per_s", "updates_per_s", "wall_s")}
+                          for r in rows]
+    original = strip(run_log.read_csv(smoke_run_dir["dir"] / "metrics.csv"))
+    out = tmp_path / "r"
+    shutil.copytree(smoke_run_dir["dir"], out)
+    (out / "metrics.csv").unlink()             # rebuilt from metrics_per_seed.csv
+    assert cli.main(["train", "--out", str(out), "--resume", "--total-steps", "300"]) == 0
+    err = capsys.readouterr().err
+    assert "metrics.csv was missing: rebuilt its rows of chunks 0..1" in err
+    rows = run_log.read_csv(out / "metrics.csv")
+    assert [r["chunk"] for r in rows] == [0, 1, 2] and strip(rows[:2]) == original
+    assert not (out / run_log.INCOMPLETE).exists()
+    out = tmp_path / "r2"                      # both gone: not pretended complete
+    shutil.copytree(smoke_run_dir["dir"], out)
+    (out / "metrics.csv").unlink()
+    (out / "metrics_per_seed.csv").unlink()
+    assert cli.main(["train", "--out", str(out), "--resume", "--total-steps", "300"]) == 0
+    err = capsys.readouterr().err
+    assert "metrics.csv is missing: its rows of chunks 0..1 are lost" in err
+    assert [r["chunk"] for r in run_log.read_csv(out / "metrics.csv")] == [2]
+    assert "rows of chunks 0..1 lost" in (out / run_log.INCOMPLETE).read_text()
+
+
+@pytest.mark.slow
+def test_a_file_size_limit_is_one_line(tmp_path):
+    import resource
+    out = tmp_path / "r"
+    limit = 64 << 10                           # below the smoke checkpoint's largest file
+    proc = subprocess.run([sys.executable, "-m", "cli", *SMOKE, "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600,
+                          preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)),
+                          env={**os.environ, "JAX_PLATFORMS": "cpu", "GTRL_COMPILE_CACHE": "off"})
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "File too large" in lines[0] and "start afresh" in lines[0], lines[:20]
+    # the run said what it runs and that it compiles (no progress bar at 0 %)
+    assert "config:" in proc.stdout and "compiling" in proc.stdout
 
 
 def test_export_and_eval_of_a_folder_without_checkpoint_say_so(tmp_path, capsys):

@@ -364,11 +364,11 @@ def _train_locked(cfg, out, prog, resume, init_params, init_path, stop_after, pr
             _write_json_atomic(out / "config.json", {**cfg.to_dict(), "_preset": meta.get("preset")})
             print_run_header(out, cfg, start, meta.get("preset"), meta["chunk"])
     else:
-        if lead and out.is_dir():
+        if lead and restartable(out):
             aside = set_aside_previous_start(out)
-            if aside is not None:
-                print(f"gtrl train: what the earlier start in {out} logged before its first "
-                      f"checkpoint is now in {aside}; starting afresh", file=sys.stderr)
+            kept = f" (what it logged is now in {aside})" if aside is not None else ""
+            print(f"gtrl train: {out} holds a run that stopped before its first checkpoint, "
+                  f"so nothing to resume; starting afresh in it{kept}", file=sys.stderr)
         state = prog.init(init_params)
         start = 0
         if lead:

@@ -102,10 +102,9 @@ def resolve(args):
         except GTRLError as e:
             raise GTRLError(f"--resume: {e}") from None
     if run_lib.restartable(out):
-        logged = run_lib.logged_chunks(out)
-        kept = f" (the {logged} chunk(s) it logged are set aside, not deleted)" if logged else ""
-        print(f"gtrl train: {out} holds a run that stopped before its first checkpoint, so "
-              f"nothing to resume; starting afresh in it{kept}", file=sys.stderr)
+        if getattr(args, "print_config", False):      # (else train says so, once it holds the lock)
+            print(f"gtrl train: {out} holds a run that stopped before its first checkpoint: "
+                  f"a run would start afresh in it", file=sys.stderr)
     elif out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise GTRLError(f"--out {out} already exists and is not empty; pass --resume to "
                         f"continue that run or choose a new folder")
