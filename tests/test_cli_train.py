@@ -149,3 +149,52 @@ def test_pretrain_preset_takes_that_presets_model(tmp_path, capsys):
                      "--out", str(out)]) == 0
     meta = json.loads(__import__("numpy").load(out / "policy.npz")["__meta__"].tobytes())
     assert meta["model"]["dim"] == tc.preset("smoke").model.dim
+
+
+def test_config_file_from_print_config_with_flags_over_it(tmp_path, capsys):
+    printed = _printed_config(["--preset", "smoke", "--out", str(tmp_path / "a"), "--seeds", "2"],
+                              capsys)
+    path = tmp_path / "smoke.json"
+    path.write_text(json.dumps(printed))
+    cfg = _printed_config(["--config", str(path), "--out", str(tmp_path / "b"), "--seed", "3",
+                           "--env.max-steps", "40"], capsys)
+    assert cfg == {**printed, "seed": 3, "env": {**printed["env"], "max_steps": 40}}
+    # a run folder's config.json (with its _preset) and a partial file (the rest: defaults)
+    path.write_text(json.dumps({**printed, "_preset": "smoke"}))
+    assert _printed_config(["--config", str(path), "--out", str(tmp_path / "c")], capsys) == printed
+    path.write_text(json.dumps({"seeds": 2, "env": {"max_steps": 50}}))
+    cfg = _printed_config(["--config", str(path), "--out", str(tmp_path / "d")], capsys)
+    default = json.loads(json.dumps(tc.TrainConfig().to_dict()))       # tuples as lists
+    assert cfg == {**default, "seeds": 2, "env": {**default["env"], "max_steps": 50}}
+    assert not any(tmp_path.glob("[abcd]"))
+
+
+@pytest.mark.parametrize("content,extra,message", [
+    (None, [], "cannot read config file"),
+    ("{not json", [], "is not JSON"),
+    ("[1, 2]", [], "must hold a JSON object"),
+    ('{"seedz": 2}', [], "unknown field(s) ['seedz']"),
+    ('{"env": {"image_widht": 16}}', [], "unknown env field(s) ['image_widht']"),
+    ('{"env": 3}', [], "'env' must be an object"),
+    ('{"gamma": 2}', [], "gamma must be in [0, 1)"),
+    ('{"eval_every": 0, "stop_at_success": 0.5}', [], "stop_at_success needs evaluations"),
+    ('{}', ["--preset", "smoke"], "not with --preset"),
+    ('{}', ["--resume"], "not with --resume"),
+])
+def test_bad_config_files_are_one_line(content, extra, message, tmp_path, capsys):
+    path = tmp_path / "c.json"
+    if content is not None:
+        path.write_text(content)
+    assert cli.main(["train", "--config", str(path), "--out", str(tmp_path / "r"), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--stop-at-success", "0.8"], "stop_at_success needs evaluations during training"),
+    (["--eval-every", "2", "--stop-at-success", "1.5"], "stop_at_success must be a success rate"),
+    (["--eval-every", "1", "--eval-episodes", "0"], "eval_episodes must be an integer >= 1"),
+])
+def test_bad_evaluation_flags(flags, message, tmp_path, capsys):
+    assert cli.main(["train", "--preset", "smoke", "--out", str(tmp_path / "r"), *flags]) == 2
+    assert message in capsys.readouterr().err

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import numpy as np
 import pytest
@@ -307,3 +308,38 @@ def test_divergence_message_of_a_sweep_names_the_combination():
     with pytest.raises(run_log.TrainingDiverged,
                        match=r"seed\(s\) \[1\]: actor_lr=0.01\).*start a new run without"):
         run_log.check_finite(3, metrics, combos={0: "actor_lr=0.001", 1: "actor_lr=0.01"})
+
+
+def test_the_compile_line_says_how_long_the_first_chunk_took_last_time(tmp_path, monkeypatch,
+                                                                       capsys):
+    from train import compile_cache
+    from train import train_config as tc
+    monkeypatch.setenv("GTRL_COMPILE_CACHE", str(tmp_path))
+    prog, cfg = types.SimpleNamespace(compiled={}), tc.preset("smoke")
+    key = run.announce_compile(prog, cfg)
+    assert capsys.readouterr().out == "gtrl train: compiling the first chunk…\n"
+    compile_cache.record_first_chunk(key, 41.7)
+    assert run.announce_compile(prog, cfg) == key
+    assert capsys.readouterr().out == "gtrl train: compiling (first chunk, ≈ 42 s last time)…\n"
+    other = tc.build(cfg, {"batch_size": 8})          # another program: no estimate of its own
+    run.announce_compile(prog, other)
+    assert "≈" not in capsys.readouterr().out
+    prog.compiled["chunk"] = object()                 # compiled in this process already
+    assert run.announce_compile(prog, cfg) is None and capsys.readouterr().out == ""
+
+
+def _fake_metrics(seeds=1):
+    one = np.ones(seeds)
+    return {"episodes": 2 * one, "return_sum": -10 * one, "success": one, "collision": one * 0,
+            "timeout": one, "length_sum": 40 * one, "env_steps": 100 * one,
+            **{k: 0.5 * one for k in ("critic_loss", "actor_loss", "alpha_loss", "alpha", "q",
+                                      "entropy")}}
+
+
+def test_the_progress_bar_starts_after_the_first_chunk(tmp_path, capsys):
+    logger = run_log.RunLogger(tmp_path, 300, 1, progress=True, tensorboard=False)
+    assert capsys.readouterr().err == ""             # no bar at 0 % while the chunk compiles
+    logger.log_chunk(0, _fake_metrics(), 100, 100, 30.0)
+    err = capsys.readouterr().err
+    assert "100/300" in err and "0/300" not in err.replace("100/300", "")
+    logger.close()

@@ -386,3 +386,68 @@ def test_make_mesh_rules():
     assert loop.make_mesh(3, 4, devs) is None
     with pytest.raises(GTRLError, match="must divide num_envs"):
         loop.make_mesh(1, 3, list(range(2)))    # plain ints stand in for devices
+
+
+def test_evaluation_during_training_logs_keeps_the_best_and_stops_at_the_target(tmp_path):
+    from gtrl_jax.runtime import policy_file
+    from train import run as run_lib
+    prog = loop.get_program(SMOKE)
+    cfg = tc.build(SMOKE, {"total_steps": 500, "eval_every": 1, "stop_at_success": 0.7})
+    with pytest.raises(GTRLError, match="eval_every needs an evaluator"):
+        train(cfg, tmp_path / "none", program=prog, preset="smoke")
+    # what the fixed set would say, per chunk and agent (the real one: test_cli_eval_every)
+    scripted = [[0.2, 0.4], [0.1, 0.3], [0.9, 0.6], [1.0, 1.0], [1.0, 1.0]]
+    seen = []
+
+    def evaluator(params):
+        assert np.asarray(params["actor"]["mean"]["kernel"]).shape[0] == 2    # both agents
+        seen.append(params)
+        return [{"success": s, "return": 10 * s} for s in scripted[len(seen) - 1]]
+
+    out = tmp_path / "r"
+    summary = train(cfg, out, program=prog, preset="smoke", evaluator=evaluator)
+    assert summary["reached_target"] == 0.7 and summary["chunk"] == 2 and len(seen) == 3
+    rows = _rows(out / "metrics.csv")
+    assert [float(r["eval_success"]) for r in rows] == pytest.approx([0.3, 0.2, 0.75])
+    assert [float(r["eval_success_std"]) for r in rows] == pytest.approx([0.1, 0.1, 0.15])
+    assert [float(r["eval_success"]) for r in _rows(out / "metrics_per_seed.csv")] == \
+        pytest.approx([0.2, 0.4, 0.1, 0.3, 0.9, 0.6])
+    assert checkpoint.Checkpoints(out, read_only=True).latest() == 2   # saved when it stopped
+    best = json.loads((out / "best" / "best.json").read_text())
+    assert (best["chunk"], best["agent"], best["success"]) == (2, 0, 0.9)
+    _, arrays = policy_file.read(out / "best" / "policy.npz")
+    params, _ = checkpoint.Checkpoints(out, read_only=True).restore_params(2)
+    np.testing.assert_array_equal(arrays["actor/mean/kernel"],
+                                  np.asarray(params["actor"]["mean"]["kernel"])[0])
+    tb = b"".join(p.read_bytes() for p in (out / "tb").iterdir())
+    assert b"eval/success" in tb and b"seed_1/eval_success" in tb
+    # a worse evaluation leaves the kept policy alone
+    assert run_lib.keep_best(out, cfg, 3, seen[0], [{"success": 0.5, "return": 0.0}] * 2) is None
+    assert json.loads((out / "best" / "best.json").read_text()) == best
+
+
+def test_cli_eval_every_uses_the_fixed_evaluation_set(tmp_path, capsys):
+    from cli.main import main as cli_main
+    from eval import protocol
+    from gtrl_jax.compile_options import fast_compile_options
+    from gtrl_jax.runtime import policy_file
+    out = tmp_path / "r"
+    assert cli_main(["train", "--preset", "smoke", "--seeds", "2", "--no-progress", "--out",
+                     str(out), "--eval-every", "2", "--eval-seeds", "1", "--eval-episodes",
+                     "3"]) == 0
+    assert "best policy:" in capsys.readouterr().out
+    rows = _rows(out / "metrics.csv")
+    assert rows[0]["eval_success"] in ("", "nan") and rows[1]["eval_success"] not in ("", "nan")
+    # the same numbers from the protocol itself, on the checkpoint's agents
+    params, cfg, _ = policies.load_agents(out, 1)
+    env = loop.get_program(cfg).env
+    nets = loop.get_program(cfg).nets
+    success = [protocol.evaluate(env, nets, jax.tree_util.tree_map(lambda x: x[a], params),
+                                 cfg.world, cfg.env.max_steps, cfg.env.dt, 1, 3,
+                                 fast_compile_options(True))["summary"]["success"]["mean"]
+               for a in range(2)]
+    assert float(rows[1]["eval_success"]) == pytest.approx(np.mean(success))
+    best = json.loads((out / "best" / "best.json").read_text())
+    assert best["chunk"] == 1 and best["success"] == max(success)
+    meta, _ = policy_file.read(out / "best" / "policy.npz")
+    assert "chunk 1" in meta["source"]
