@@ -186,12 +186,13 @@ def test_resume_with_metrics_missing_rebuilds_or_says_what_is_lost(tmp_path, cap
 
 @pytest.mark.slow
 def test_a_file_size_limit_is_one_line(tmp_path):
-    import resource
     out = tmp_path / "r"
-    limit = 64 << 10                           # below the smoke checkpoint's largest file
-    proc = subprocess.run([sys.executable, "-m", "cli", *SMOKE, "--out", str(out)], cwd=ROOT,
+    # RLIMIT_FSIZE below the smoke checkpoint's largest file, set in the child before it execs
+    # the CLI (as `ulimit -f 64` would; a preexec_fn would fork this multithreaded process)
+    limited = ("import os, resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (65536, 65536)); "
+               "os.execv(sys.executable, [sys.executable, '-m', 'cli', *sys.argv[1:]])")
+    proc = subprocess.run([sys.executable, "-c", limited, *SMOKE, "--out", str(out)], cwd=ROOT,
                           capture_output=True, text=True, timeout=600,
-                          preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)),
                           env={**os.environ, "JAX_PLATFORMS": "cpu", "GTRL_COMPILE_CACHE": "off"})
     assert proc.returncode == 1, proc.stderr[-3000:]
     lines = proc.stderr.strip().splitlines()

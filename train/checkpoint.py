@@ -207,7 +207,7 @@ class Checkpoints:
                                    f"before the first one was saved")
             raise GTRLError(f"{run_dir} has no checkpoints/ folder: is it a run folder written "
                             f"by `gtrl train`?")
-        if not read_only:
+        if not read_only and jax.process_index() == 0:     # one process moves them
             set_aside_unsealed(run_dir)
         self._mngr = _manager(self.directory, None if read_only else keep, read_only)
 
