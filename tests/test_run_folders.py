@@ -196,7 +196,7 @@ def test_a_file_size_limit_is_one_line(tmp_path):
                           env={**os.environ, "JAX_PLATFORMS": "cpu", "GTRL_COMPILE_CACHE": "off"})
     assert proc.returncode == 1, proc.stderr[-3000:]
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "File too large" in lines[0] and "start afresh" in lines[0], lines[:20]
+    assert len(lines) == 1 and "File too large" in lines[0] and "start afresh" in lines[0], proc.stderr[:4000]
     # the run said what it runs and that it compiles (no progress bar at 0 %)
     assert "config:" in proc.stdout and "compiling" in proc.stdout
 

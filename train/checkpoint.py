@@ -109,8 +109,11 @@ class _quiet_worker_errors:
         return self._buffer
 
     def __exit__(self, *exc):
-        self._logger.removeHandler(self._handler)
-        self._logger.propagate = self._propagate
+        if exc[0] is None:
+            self._logger.removeHandler(self._handler)
+            self._logger.propagate = self._propagate
+        # else: after a failed save orbax's threads may still log it (when the manager closes,
+        # at exit), with tracebacks: absl stays captured, the failure is reported once already
         self._redirect.__exit__(*exc)
 
 
