@@ -23,7 +23,6 @@ from envs.world import World
 
 ROBOT_MASS = 20.0          # kg, about an AgileX Scout Mini
 CHASSIS_HEIGHT = 0.25      # m, only drawn (no physical role)
-ROBOT_JOINTS = ("slide_x", "slide_y", "hinge_yaw")
 
 
 def _f(x: float) -> str:

@@ -17,8 +17,6 @@ import traceback
 
 from gtrl_common.errors import GTRLError
 
-SIZES_HELP = "image sizes as WIDTHxHEIGHT, e.g. 160x120 80x60"
-
 
 def parse_size(text: str) -> tuple[int, int]:
     """'160x120' -> (160, 120)."""
