@@ -1,6 +1,7 @@
 """`gtrl study`: the paper's whole evaluation, stage by stage, into one folder with a report.
 
-    gtrl study --scale demo --out runs/study-demo                 # the whole study on a CPU
+    gtrl study --scale demo --out runs/study-demo                 # the quick look on a CPU
+    gtrl study --scale cpu --out runs/study-cpu                   # the faithful CPU study (hours)
     gtrl study --scale paper --out runs/study-paper --stages methods attention
     gtrl study --scale paper --out runs/study-paper --budget-minutes 9   # resumable parts
     gtrl study --scale demo --out runs/study-demo --force attention      # redo one stage
@@ -24,7 +25,9 @@ def add_arguments(parser) -> None:
     from eval.study.scales import SCALES
 
     parser.add_argument("--scale", default="demo", choices=sorted(SCALES),
-                        help="smoke (tests), demo (a 2-core CPU, ~30 min), paper (a GPU)")
+                        help="smoke (tests), demo (a 2-core CPU, ~30 min, the quick look), "
+                             "cpu (the paper's model structure and >= 30 k SAC updates per "
+                             "agent, both critic layouts: a 2-core CPU, hours), paper (a GPU)")
     parser.add_argument("--out", required=True, help="study folder (created, or continued)")
     parser.add_argument("--stages", nargs="+", default=list(STAGE_ORDER), metavar="STAGE",
                         help=f"stages to run, of {', '.join(STAGE_ORDER)}")

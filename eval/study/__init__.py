@@ -1,10 +1,11 @@
-"""The paper's evaluation as one program: `gtrl study --scale demo|paper --out DIR`.
+"""The paper's evaluation as one program: `gtrl study --scale smoke|demo|cpu|paper --out DIR`.
 
 Stages (each cached in DIR/<stage>/result.json; a finished stage is skipped on re-run, a killed
 study resumes where it stopped, its training runs through their own resume):
   methods        learning curves of GoT-SAC, ViT-SAC, ConvNet-SAC and GTRL (collect -> pretrain
-                 -> SAC from the pre-trained GoT), the same env steps; AUC, steps to 50 / 80 %,
-                 training efficiency beside the paper's +129 % / +86 %
+                 -> SAC from the pre-trained GoT) under every critic layout of the scale, the
+                 same env steps; AUC, steps to 50 / 80 %, training efficiency beside the
+                 paper's +129 % / +86 %; SAC updates per agent and the temperature alpha
   boxplot        every final policy (+ MultiModal CIL, the expert, the planner baseline when the
                  project has one) on the fixed evaluation set; success boxplot and outcome table
   attention      readout attention, rollout, flow on fixed scenes; Gini / Shannon-Wiener indices
@@ -75,8 +76,10 @@ def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
         done.append(stage)
     results = {s: read_json(study.out / s / "result.json") for s in STAGE_ORDER
                if (study.out / s / "result.json").is_file()}
+    from eval.study import design
     meta = {"command": _command_line(), "commit": _git_commit(), "machine": _machine(),
-            "scale": scale, "world": world, "overrides": overrides_of(study.scale)}
+            "scale": scale, "world": world, "overrides": overrides_of(study.scale),
+            "design": design.describe(study)}
     write_json(study.out / "results.json", {"meta": meta, "stages": results})
     report = report_lib.write_report(study, results, meta)
     return {"done": done, "incomplete": incomplete, "report": str(report)}

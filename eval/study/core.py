@@ -4,7 +4,11 @@ Layout of a study folder DIR:
     study.json            scale, world and the resolved settings (a re-run must match them)
     demos/                expert demonstrations (train.demos)
     pretrain/<name>/      imitation pre-training outputs (policy.npz / cil.npz)
-    runs/<name>/          training run folders (train.run; resumed when a study is re-run)
+    runs/<layout>/<name>/ training run folders (train.run; resumed when a study is re-run), one
+                          per critic layout of the scale (StudyScale.layouts) and method;
+                          runs/<layout>/<name>/policies/ holds every agent's exported policy
+                          (agent_<i>.npz + manifest.json): the stages after training read
+                          those, so a folder without the runs' checkpoints still resumes
     <stage>/result.json   a finished stage (written last, atomically): it is skipped on re-run
     <stage>/*.png         the stage's figures
     report.md, report.html, results.json
@@ -25,6 +29,9 @@ LABELS = {"got_sac": "GoT-SAC", "vit_sac": "ViT-SAC", "convnet_sac": "ConvNet-SA
           "gtrl": "GTRL (pre-trained GoT + SAC)", "cil": "MultiModal CIL", "dwa": "DWA planner",
           "expert": "privileged expert"}
 ENCODER = {"got_sac": "got", "vit_sac": "vit", "convnet_sac": "convnet", "gtrl": "got"}
+LAYOUT_LABELS = {"shared": "shared critic (paper text: Q heads on the actor encoder's latent)",
+                 "separate": "separate ConvNet critic (authors' code)"}
+POLICIES = "policies"           # a run folder's exported policies (Study.trained)
 
 
 class StageIncomplete(Exception):
@@ -86,10 +93,22 @@ class Study:
                   **self.scale.train, **train}
         return tc.build(tc.preset(self.scale.preset), fields, self.scale.env, self.scale.model)
 
-    def method_config(self, name: str, **model):
+    @property
+    def layouts(self) -> tuple[str, ...]:
+        """The critic layouts every SAC method trains under; the first is the one the stages
+        after `methods` read."""
+        return tuple(self.scale.layouts)
+
+    def seeds_of(self, name: str) -> int:
+        """Training seeds of a method (StudyScale.method_seeds, else StudyScale.seeds)."""
+        return int(self.scale.method_seeds.get(name, self.scale.seeds))
+
+    def method_config(self, name: str, layout: str | None = None, **model):
+        """The TrainConfig of one of METHODS under a critic layout (default: the first)."""
         from gtrl_common import dataclass_flags
         from train import train_config as tc
-        cfg = self.base_config()
+        cfg = self.base_config(seeds=self.seeds_of(name))
+        model.setdefault("critic_layout", layout or self.layouts[0])
         cfg = dataclass_flags.replace(cfg, model=dataclass_flags.replace(
             cfg.model, encoder=ENCODER[name], **model))
         return tc.hot_start(cfg, {}) if name == "gtrl" else cfg
@@ -148,8 +167,11 @@ class Study:
         from train.checkpoint import finished_checkpoints
 
         run_dir = self.out / "runs" / name
+        if exported(run_dir, cfg):          # finished (its checkpoints may be gone)
+            return run_dir
         done = finished_checkpoints(run_dir)
         if done and max(done) + 1 >= cfg.num_chunks:
+            export_policies(run_dir)
             return run_dir
         resume = bool(done)
         if run_dir.exists() and not resume and not run_lib.restartable(run_dir):
@@ -163,13 +185,16 @@ class Study:
         if summary and "stopped_by" in summary:
             raise StageIncomplete(f"training {name} stopped at chunk {summary['chunk']} "
                                   f"({summary['stopped_by']})")
+        export_policies(run_dir)
         return run_dir
 
-    def method_run(self, name: str) -> pathlib.Path:
-        """The trained run of one of METHODS (GTRL pre-trains its GoT first)."""
-        cfg = self.method_config(name)
+    def method_run(self, name: str, layout: str | None = None) -> pathlib.Path:
+        """The trained run of one of METHODS under a critic layout (default: the first of
+        the scale's), in runs/<layout>/<name> (GTRL pre-trains its GoT first)."""
+        layout = layout or self.layouts[0]
+        cfg = self.method_config(name, layout)
         init = self.pretrained("got", "got", cfg.model) if name == "gtrl" else None
-        return self.trained(name, cfg, init)
+        return self.trained(f"{layout}/{name}", cfg, init)
 
 
 def release_compiled() -> None:
@@ -202,13 +227,76 @@ def _field_defaults(cls) -> dict:
     return out
 
 
-def agents(run_dir) -> list[tuple[dict, object]]:
-    """[(params, TrainConfig)] of every agent of a run's newest checkpoint."""
+def run_config(run_dir):
+    """The TrainConfig of a run folder (its config.json)."""
+    from train import train_config as tc
+    saved = read_json(pathlib.Path(run_dir) / "config.json")
+    saved.pop("_preset", None)
+    return tc.from_dict(saved)
+
+
+def export_policies(run_dir) -> dict:
+    """Every agent of a finished run's newest checkpoint as RUN/policies/agent_<i>.npz (the
+    actor: encoder + head, what the stages after training and a robot need), then
+    RUN/policies/manifest.json (written last: its presence means all files are there)."""
     import jax
 
+    from gtrl_jax.export import export_policy
+    from train.policies import load_agents
+
+    params, cfg, meta = load_agents(run_dir, None)     # one restore for all agents
+    folder = pathlib.Path(run_dir) / POLICIES
+    folder.mkdir(parents=True, exist_ok=True)
+    for a in range(cfg.seeds):
+        export_policy(jax.tree_util.tree_map(lambda x, a=a: x[a], params), cfg.model,
+                      folder / f"agent_{a}.npz", cfg.env,
+                      source=f"{run_dir} (agent {a}, seed {cfg.seed + a}, chunk {meta['chunk']}, "
+                             f"{meta['env_steps']} env steps)")
+    manifest = {"agents": cfg.seeds, "chunk": meta["chunk"], "env_steps": meta["env_steps"],
+                "num_chunks": cfg.num_chunks, "files": [f"agent_{a}.npz" for a in range(cfg.seeds)]}
+    write_json(folder / "manifest.json", manifest)
+    return manifest
+
+
+def exported(run_dir, cfg=None) -> bool:
+    """Whether a run folder holds the exported policies of its finished training (of `cfg`'s
+    length when given)."""
+    path = pathlib.Path(run_dir) / POLICIES / "manifest.json"
+    if not path.is_file():
+        return False
+    try:
+        manifest = read_json(path)
+    except (OSError, ValueError):
+        return False
+    done = manifest.get("chunk", -1) + 1 >= manifest.get("num_chunks", 1 << 30)
+    if cfg is not None:
+        done = done and manifest["num_chunks"] == cfg.num_chunks and manifest["agents"] == cfg.seeds
+    return done and all((path.parent / f).is_file() for f in manifest.get("files", ()))
+
+
+def agents(run_dir) -> list[tuple[dict, object]]:
+    """[(params, TrainConfig)] of every agent of a run: its exported policies (params =
+    {"encoder", "actor"}) when the run finished, else its newest checkpoint's full params."""
+    import jax
+
+    if exported(run_dir):
+        from gtrl_jax.networks import make_networks
+        from train.policies import load_pretrained
+        cfg = run_config(run_dir)
+        template = jax.eval_shape(make_networks(cfg.model, cfg.image_shape).init,
+                                  jax.random.PRNGKey(0))
+        return [(load_pretrained(pathlib.Path(run_dir) / POLICIES / f"agent_{a}.npz", cfg.model,
+                                 cfg.env, template), cfg) for a in range(cfg.seeds)]
     from train.policies import load_agents
     params, cfg, _ = load_agents(run_dir, None)         # one restore for all agents
     return [(jax.tree_util.tree_map(lambda x, a=a: x[a], params), cfg) for a in range(cfg.seeds)]
+
+
+def policy_file(run_dir, agent: int = 0) -> pathlib.Path:
+    """The exported policy file of one agent of a finished run (exported now if missing)."""
+    if not exported(run_dir):
+        export_policies(run_dir)
+    return pathlib.Path(run_dir) / POLICIES / f"agent_{agent}.npz"
 
 
 def write_json(path, obj) -> None:

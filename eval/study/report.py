@@ -53,6 +53,8 @@ def blocks(results: dict, meta: dict, scale) -> list:
                [["GoT-SAC vs ViT-SAC", _pct(r["efficiency"]["got_vs_vit_pct"]), "+129 %"],
                 ["GoT-SAC vs ConvNet-SAC", _pct(r["efficiency"]["got_vs_convnet_pct"]), "+86 %"],
                 ["GTRL vs GoT-SAC", _pct(r["efficiency"]["gtrl_vs_got_pct"]), "(faster, no number)"]])]
+    from eval.study.design_report import design_blocks, layout_blocks
+    b += design_blocks(meta) + layout_blocks(results.get("methods", {}))
     if "boxplot" in results:
         r = results["boxplot"]
         b += [("h", "2. Success on the fixed evaluation set"),

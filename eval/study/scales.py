@@ -5,10 +5,19 @@
   the training world itself, on the boxplot's set, so it reads the boxplot's evaluations
   (another world compiles every policy again). Its programs compile quickly and run slowly
   (gtrl_jax/compile_options.py).
-- demo: the whole study on a 2-core CPU in under half an hour: the demo preset's 32x24 camera
-  and small models, 1-3 m goals in the lab, 3 seeds, 10 k env steps per agent.
+- demo: the whole study on a 2-core CPU in under half an hour, the quick look: the demo preset's
+  32x24 camera and small models (its ConvNet sized to the transformers' parameter count),
+  1-3 m goals in the lab, 3 seeds, 10 k env steps per agent (1.2 k SAC updates: early learning
+  only).
   Both CPU scales train two runs at a time (one's compile and Python overlap the other's
   steps: 1.3x on two cores); the numbers are the same as one at a time.
+- cpu: the paper's algorithm and model structure at a size a 2-core CPU trains in hours:
+  64x48 images (8x6 px patches of an 8x8 grid), a 2-block 4-head GoT with the goal token at
+  position 0, a ViT-SAC that differs from it only in its class-token readout and goal concat,
+  a ConvNet within 2x of their parameter counts, the paper's batch 32 at its replay ratio
+  (32 sampled transitions per env step) for >= 30 k SAC updates per agent, goals 1-8 m with
+  lambda = 10 m (d-hat 0.1-0.8, the office loop's legs inside), every SAC method under both
+  critic layouts. What it relaxes to fit is in its `relaxed` field (and the report).
 - paper: 160x120 RGB x 4 frames, the paper's models and hyper-parameters, 5 seeds x 100 k env
   steps per method, on a GPU (each stage split to fit the device's 10-minute calls).
 A result at one scale is reported as that scale's, never as another's.
@@ -25,7 +34,7 @@ class StudyScale:
     """Sizes of every stage of `gtrl study` at one scale."""
 
     name: str
-    """smoke | demo | paper."""
+    """smoke | demo | cpu | paper."""
     preset: str
     """Training preset the methods start from (train/train_config.py)."""
     seeds: int
@@ -78,6 +87,24 @@ class StudyScale:
     """Calls timed per inference measurement of the complexity stage."""
     planner: dict = dataclasses.field(default_factory=dict)
     """PlannerConfig overrides of the DWA baseline (none: the documented defaults)."""
+    layouts: tuple[str, ...] = ("shared",)
+    """Critic layouts every SAC method trains under (ModelConfig.critic_layout: shared = the
+    paper's text, separate = the authors' code); the first is the one later stages read."""
+    method_seeds: dict = dataclasses.field(default_factory=dict)
+    """{method: seeds} for methods that train fewer (or more) seeds than `seeds`."""
+    relaxed: tuple[str, ...] = ()
+    """What this scale relaxes from the paper and why (the report lists it)."""
+
+    def __post_init__(self):
+        from eval.study.core import METHODS
+        if not self.layouts or len(set(self.layouts)) != len(self.layouts) or \
+                any(l not in ("shared", "separate") for l in self.layouts):
+            raise GTRLError(f"study layouts must be distinct values of 'shared' / 'separate', "
+                            f"got {self.layouts!r}")
+        for name, n in self.method_seeds.items():
+            if name not in METHODS or not isinstance(n, int) or isinstance(n, bool) or n < 1:
+                raise GTRLError(f"method_seeds: expected {{method: seeds >= 1}} with a method "
+                                f"of {list(METHODS)}, got {name!r}: {n!r}")
 
 
 _TINY = dict(grid=(4, 4), dim=8, blocks=1, heads=1, head_dim=8, mlp_dim=16,
@@ -94,7 +121,7 @@ SCALES = {
         perturb_modes=("none", "scale"), ablation_heads=(1, 2),
         ablation_blocks=(1,), ablation_steps=200, ablation_seeds=2,
         general_worlds=("lab",), general_seeds=2, general_episodes=4, loop_repetitions=2,
-        timing_calls=20,
+        timing_calls=20, layouts=("shared", "separate"),
         # a smaller planner program (straight-line goal metric, no scan memory, fewer beams and
         # arcs): the smoke study checks the plumbing; tests/test_planner.py the default planner
         planner=dict(goal_metric="euclidean", memory_scans=0, laser_beams=90, v_samples=3,
@@ -103,14 +130,30 @@ SCALES = {
         name="demo", preset="demo", seeds=3, total_steps=10_240, parallel_methods=2,
         env=dict(image_width=32, image_height=24, max_steps=60, **NEAR_GOALS),
         demo_episodes=200, pretrain_epochs=40, eval_seeds=20, eval_episodes=50,
+        # the ConvNet sized so that every encoder's parameter count is within 2x of the
+        # others' (eval/study/design.py): 11.0 k against GoT 12.8 k and ViT 12.8 k
+        model=dict(conv_channels=(16, 64), conv_kernel=3),
         perturb_seeds=20, perturb_episodes=20, ablation_heads=(2, 4, 8),
         ablation_blocks=(1, 2, 4), ablation_steps=6_144, general_seeds=10,
+        general_episodes=20, loop_repetitions=10),
+    "cpu": StudyScale(
+        name="cpu", preset="paper", seeds=5, total_steps=32_768, parallel_methods=2,
+        env=dict(image_width=64, image_height=48, channels=1, max_steps=150, lambda_goal=10.0,
+                 goal_min_distance=1.0, goal_max_distance=8.0),
+        train=dict(num_envs=8, updates_per_step=8, chunk_steps=1_024, checkpoint_every=4,
+                   keep_checkpoints=2),
+        model=dict(grid=(8, 8), dim=16, blocks=2, heads=4, head_dim=4, mlp_dim=64,
+                   goal_embed_dim=16, conv_channels=(8, 16, 16), conv_kernel=5),
+        layouts=("shared", "separate"),
+        demo_episodes=200, pretrain_epochs=40, eval_seeds=10, eval_episodes=20,
+        perturb_seeds=10, perturb_episodes=20, ablation_heads=(4, 8),
+        ablation_blocks=(2, 4), ablation_steps=8_192, general_seeds=5,
         general_episodes=20, loop_repetitions=10),
     "paper": StudyScale(name="paper", preset="paper", seeds=5, total_steps=100_000),
 }
 
 
-_DICTS = ("env", "train", "model", "planner")   # StudyScale fields that hold overrides
+_DICTS = ("env", "train", "model", "planner", "method_seeds")   # StudyScale fields that hold overrides
 
 
 def scale(name: str, overrides: dict | None = None) -> StudyScale:

@@ -8,7 +8,8 @@ import time
 import numpy as np
 
 from eval.study import curves as curve_lib
-from eval.study.core import LABELS, METHODS, Study, agents, read_json, release_compiled, write_json
+from eval.study.core import (LABELS, LAYOUT_LABELS, METHODS, Study, agents, read_json,
+                             release_compiled, write_json)
 from eval.figures import boxplot
 
 # The paper's numbers, beside which the study reports its own.
@@ -62,39 +63,179 @@ def _workers(study: Study, runs: int) -> int:
     return max(1, min(study.scale.parallel_methods, runs))
 
 
+def _method_runs(study: Study) -> list[tuple[str, str]]:
+    """(layout, method) of every training run of the methods stage, in the order they train:
+    GoT-SAC and ViT-SAC under every layout first (the paper's central comparison: what a time
+    budget or a kill leaves unfinished is the rest), then ConvNet-SAC and GTRL."""
+    first = [(layout, m) for m in ("got_sac", "vit_sac") for layout in study.layouts]
+    return first + [(layout, m) for m in METHODS if m not in ("got_sac", "vit_sac")
+                    for layout in study.layouts]
+
+
+def _run_record(study: Study, layout: str, name: str, run) -> dict:
+    """One run's curves (against env steps and SAC updates), summary, updates per agent and
+    the temperature alpha (per seed over the chunks; whether it settled)."""
+    from train.run_log import read_csv
+
+    c = curve_lib.seed_curves(run)
+    updates = _updates_per_chunk(read_csv(f"{run}/metrics.csv"), study.method_config(name, layout))
+    alpha = _per_seed_column(run, "alpha", c)
+    settle = alpha_settled(alpha)
+    return {"run": str(run), "layout": layout, "seeds": int(c["success"].shape[0]),
+            "summary": curve_lib.summary(c), "updates_per_agent": int(updates[-1]),
+            "final_alpha": alpha[:, -1].tolist(), **settle,
+            "curves": {"env_steps": c["env_steps"].tolist(), "updates": updates.tolist(),
+                       "success": c["success"].tolist(), "return": c["return"].tolist(),
+                       "alpha": alpha.tolist(),
+                       "success_mean": np.nanmean(c["success"], 0).tolist(),
+                       "return_mean": np.nanmean(c["return"], 0).tolist()}}
+
+
+def _updates_per_chunk(rows: list[dict], cfg) -> np.ndarray:
+    """Cumulative SAC updates per agent at the end of each logged chunk: the run log's
+    updates/s over env steps/s (both aggregated the same way) times the chunk's env steps."""
+    per = [round(r["updates_per_s"] / r["steps_per_s"] * cfg.chunk_steps) if r["steps_per_s"]
+           else 0 for r in rows]
+    return np.cumsum(per, dtype=np.int64)
+
+
+def _per_seed_column(run, key: str, curves: dict) -> np.ndarray:
+    """(S, C) of one column of metrics_per_seed.csv, on the grid of `curves`."""
+    from train.run_log import read_csv
+    rows = read_csv(f"{run}/metrics_per_seed.csv")
+    steps = list(curves["env_steps"])
+    seeds = sorted({int(r["seed"]) for r in rows})
+    out = np.full((len(seeds), len(steps)), np.nan)
+    for r in rows:
+        out[seeds.index(int(r["seed"])), steps.index(r["env_steps"])] = r[key]
+    return out
+
+
+def alpha_settled(alpha, tail: float = 0.25, tolerance: float = 0.2) -> dict:
+    """Whether the temperature settled: over the last `tail` of the chunks, the seed-median
+    alpha changed by less than `tolerance` (relative). alpha: (S, C). Adam moves log alpha by
+    at most about alpha_lr per update, so a still-falling alpha fails this test."""
+    a = np.nanmedian(np.asarray(alpha, float), axis=0)
+    if a.size < 2 or not np.isfinite(a[[0, -1]]).all():
+        return {"alpha_settled": False, "alpha_change_last_quarter": None}
+    start = a[min(a.size - 2, int(round((1 - tail) * (a.size - 1))))]
+    change = float(abs(a[-1] / start - 1.0)) if start > 0 else math.inf
+    return {"alpha_settled": bool(change < tolerance), "alpha_change_last_quarter": change}
+
+
 def methods(study: Study) -> dict:
-    """Learning curves of GoT-SAC, ViT-SAC, ConvNet-SAC and GTRL, the same env steps each."""
-    runs = dict(zip(METHODS, _in_threads(study.method_run, list(METHODS),
-                                         _workers(study, len(METHODS)))))
-    curves = {name: curve_lib.seed_curves(run) for name, run in runs.items()}
-    table = {name: curve_lib.summary(c) for name, c in curves.items()}
+    """Learning curves of GoT-SAC, ViT-SAC, ConvNet-SAC and GTRL under every critic layout of
+    the scale, the same env steps each. `table`, `curves`, `runs` and `efficiency` are the
+    first layout's (the one the later stages read); `by_layout[layout][method]` holds every
+    run's record (_run_record), `efficiency_by_layout` the efficiencies per layout."""
+    from eval.study import design
+
+    pairs = _method_runs(study)
+    runs = dict(zip(pairs, _in_threads(lambda p: study.method_run(p[1], p[0]), pairs,
+                                       _workers(study, len(pairs)))))
     d = study.stage_dir("methods")
-    curve_lib.curves_figure(curves, LABELS, d / "learning_curves.png",
-                            f"{study.world}, {study.scale.name} scale, {study.scale.seeds} seeds "
-                            f"per method (training episodes, stochastic policy)")
-    return {"runs": {k: str(v) for k, v in runs.items()}, "table": table,
-            "efficiency": {"got_vs_vit_pct": curve_lib.efficiency(table["got_sac"], table["vit_sac"]),
-                           "got_vs_convnet_pct": curve_lib.efficiency(table["got_sac"],
-                                                                      table["convnet_sac"]),
-                           "gtrl_vs_got_pct": curve_lib.efficiency(table["gtrl"], table["got_sac"])},
+    by_layout, efficiency = {}, {}
+    for layout in study.layouts:
+        curves = {name: curve_lib.seed_curves(runs[layout, name]) for name in METHODS}
+        by_layout[layout] = {name: _run_record(study, layout, name, runs[layout, name])
+                             for name in METHODS}
+        table = {name: r["summary"] for name, r in by_layout[layout].items()}
+        efficiency[layout] = {
+            "got_vs_vit_pct": curve_lib.efficiency(table["got_sac"], table["vit_sac"]),
+            "got_vs_convnet_pct": curve_lib.efficiency(table["got_sac"], table["convnet_sac"]),
+            "gtrl_vs_got_pct": curve_lib.efficiency(table["gtrl"], table["got_sac"])}
+        seeds = sorted({study.seeds_of(m) for m in METHODS})
+        figure = "learning_curves.png" if layout == study.layouts[0] else \
+            f"learning_curves_{layout}.png"
+        curve_lib.curves_figure(curves, LABELS, d / figure,
+                                f"{study.world}, {study.scale.name} scale, {LAYOUT_LABELS[layout]}, "
+                                f"{'/'.join(map(str, seeds))} seeds per method (training "
+                                f"episodes, stochastic policy)")
+    _updates_figure(by_layout, d / "alpha_and_updates.png",
+                    f"{study.world}, {study.scale.name} scale: against SAC updates per agent")
+    first = study.layouts[0]
+    return {"layouts": list(study.layouts), "layout_labels": {k: LAYOUT_LABELS[k]
+                                                              for k in study.layouts},
+            "runs": {k: r["run"] for k, r in by_layout[first].items()},
+            "table": {k: r["summary"] for k, r in by_layout[first].items()},
+            "efficiency": efficiency[first], "efficiency_by_layout": efficiency,
             "paper": {"got_vs_vit_pct": PAPER["efficiency_vs_vit_pct"],
                       "got_vs_convnet_pct": PAPER["efficiency_vs_convnet_pct"]},
-            "curves": {k: {"env_steps": v["env_steps"].tolist(),
-                           "success_mean": np.nanmean(v["success"], 0).tolist(),
-                           "return_mean": np.nanmean(v["return"], 0).tolist()}
-                       for k, v in curves.items()}}
+            "curves": {k: {key: r["curves"][key] for key in ("env_steps", "updates",
+                                                              "success_mean", "return_mean")}
+                       for k, r in by_layout[first].items()},
+            "by_layout": by_layout, "design": design.describe(study)}
+
+
+def _updates_figure(by_layout: dict, path, title: str) -> None:
+    """Seed-mean success and seed-median alpha against SAC updates per agent, one line per
+    method and layout (solid: the first layout, dashed: the second, ...)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from eval.figures import save_figure
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for j, (layout, records) in enumerate(by_layout.items()):
+        for i, (name, r) in enumerate(records.items()):
+            x = r["curves"]["updates"]
+            style = dict(color=f"C{i}", linestyle=("-", "--", ":", "-.")[j % 4],
+                         label=f"{LABELS[name]}, {layout}")
+            axes[0].plot(x, r["curves"]["success_mean"], **style)
+            axes[1].plot(x, np.nanmedian(np.asarray(r["curves"]["alpha"], float), 0), **style)
+    axes[0].set_ylabel("success rate (mean over seeds)")
+    axes[1].set_ylabel("alpha (median over seeds)")
+    axes[1].set_yscale("log")
+    for ax in axes:
+        ax.set_xlabel("SAC updates per agent")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
 
 
 # ---- 2. boxplot ---------------------------------------------------------------------------
 
+def _evaluate_agents(run, world: str, seeds: int, episodes: int) -> list[dict]:
+    """Every agent of a finished run (its exported policies: no checkpoint needed) on
+    `world`'s fixed evaluation set, one protocol result each."""
+    from envs import make_env
+    from eval import protocol
+    from gtrl_jax.compile_options import fast_compile_options
+    from gtrl_jax.networks import make_networks
+
+    run_agents = agents(run)
+    cfg = run_agents[0][1]
+    env = make_env(world, cfg.env)
+    nets = make_networks(cfg.model, cfg.image_shape)
+    results = []
+    for a, (params, _) in enumerate(run_agents):
+        res = protocol.evaluate(env, nets, params, world, cfg.env.max_steps, cfg.env.dt, seeds,
+                                episodes, fast_compile_options(cfg.fast_compile))
+        res.update(agent=a, seed=cfg.seed + a, env_steps=cfg.num_chunks * cfg.chunk_steps)
+        results.append(res)
+    return results
+
+
+def _layout_key(study: Study, name: str, layout: str) -> str:
+    """A method's name in a stage's kept evaluations: plain under the first layout (what the
+    report reads), `<layout>_<name>` under the others."""
+    return name if layout == study.layouts[0] else f"{layout}_{name}"
+
+
 def _evaluate_methods(study: Study, world: str, seeds: int, episodes: int, d,
-                      planner: bool = True) -> dict:
-    """Every final policy (the four methods' agents, CIL, the expert, the planner when asked)
-    on `world`'s fixed evaluation set: {name: [result per agent]}. Each one's result is kept
-    in d/eval_<name>_<world>.json, so a stopped stage re-uses what it finished."""
+                      planner: bool = True, layouts=None) -> dict:
+    """Every final policy (the four methods' agents under each of `layouts` (default: the
+    first), CIL, the expert, the planner when asked) on `world`'s fixed evaluation set:
+    {name: [result per agent]}, a method under a further layout as `<layout>_<name>`. Each
+    one's result is kept in d/eval_<name>_<world>.json, so a stopped stage re-uses what it
+    finished."""
     from envs import make_env
     from envs.expert import Expert
-    from eval.evaluate import evaluate_expert, evaluate_imitation, evaluate_run
+    from eval.evaluate import evaluate_expert, evaluate_imitation
     from gtrl_common import dataclass_flags
 
     def kept(name, compute):
@@ -109,9 +250,12 @@ def _evaluate_methods(study: Study, world: str, seeds: int, episodes: int, d,
         return results
 
     out = {}
-    for name in METHODS:
-        out[name] = kept(name, lambda path: evaluate_run(study.method_run(name), None, world, seeds,
-                                                         episodes, "all", path)["results"])
+    for layout in layouts or study.layouts[:1]:
+        for name in METHODS:
+            out[_layout_key(study, name, layout)] = kept(
+                _layout_key(study, name, layout),
+                lambda _, n=name, l=layout: _evaluate_agents(study.method_run(n, l), world,
+                                                             seeds, episodes))
     cfg = study.base_config()
     jit = study.jit_options
 
@@ -144,14 +288,28 @@ def boxplot_stage(study: Study) -> dict:
     """Success boxplot over evaluation seeds and the outcome table of every final policy."""
     s = study.scale
     d = study.stage_dir("boxplot")
-    evaluated = _evaluate_methods(study, study.world, s.eval_seeds, s.eval_episodes, d)
-    groups = {LABELS[k]: _per_seed(v) for k, v in evaluated.items()}
+    evaluated = _evaluate_methods(study, study.world, s.eval_seeds, s.eval_episodes, d,
+                                  layouts=study.layouts)
+    further = {f"{l}_{n}": (l, n) for l in study.layouts[1:] for n in METHODS}
+    label = lambda k: (f"{LABELS[further[k][1]]}, {further[k][0]} critic" if k in further
+                       else LABELS[k])
+    groups = {label(k): _per_seed(v) for k, v in evaluated.items()}
     boxplot(groups, d / "success_boxplot.png", "success rate per evaluation seed",
             f"{study.world}: {s.eval_seeds} seeds x {s.eval_episodes} episodes, "
             f"deterministic policies ({s.name} scale)")
-    return {"per_seed_success": {k: _per_seed(v) for k, v in evaluated.items()},
-            "table": {k: _summary_row(v) for k, v in evaluated.items()},
-            "agents": {k: len(v) for k, v in evaluated.items()}}
+    first = {k: v for k, v in evaluated.items() if k not in further}
+    by_layout = {layout: {n: evaluated[_layout_key(study, n, layout)] for n in METHODS}
+                 for layout in study.layouts}
+    return {"per_seed_success": {k: _per_seed(v) for k, v in first.items()},
+            "table": {k: _summary_row(v) for k, v in first.items()},
+            "agents": {k: len(v) for k, v in first.items()},
+            "layouts": list(study.layouts),
+            "by_layout": {layout: {"per_seed_success": {n: _per_seed(v) for n, v in rows.items()},
+                                   "table": {n: _summary_row(v) for n, v in rows.items()},
+                                   "per_agent_success": {n: [r["summary"]["success"]["mean"]
+                                                             for r in v] for n, v in rows.items()},
+                                   "agents": {n: len(v) for n, v in rows.items()}}
+                          for layout, rows in by_layout.items()}}
 
 
 # ---- 3. attention -------------------------------------------------------------------------
@@ -277,7 +435,7 @@ def complexity(study: Study) -> dict:
     from gtrl_jax import complexity as cx
     from gtrl_jax.runtime import inference
     from gtrl_jax.networks import make_networks
-    from train.policies import export_agent
+    from eval.study.core import policy_file
     from train.run_log import read_csv
 
     d = study.stage_dir("complexity")
@@ -296,7 +454,8 @@ def complexity(study: Study) -> dict:
         obs = {"image": image, "goal": np.array([[0.4, 0.1]], np.float32)}
         act = jax.jit(nets.deterministic_action)
         jax_ms = _median_ms(lambda: jax.block_until_ready(act(params, obs)), study.scale.timing_calls)
-        export_agent(run, None, 0, d / f"{name}.npz")
+        import shutil                  # the run's exported policy (no checkpoint needed)
+        shutil.copyfile(policy_file(run, 0), d / f"{name}.npz")
         policy = inference.load(d / f"{name}.npz")
         numpy_ms = _median_ms(lambda: policy.act_normalized(image[0], obs["goal"][0]),
                               study.scale.timing_calls)

@@ -1,0 +1,133 @@
+"""The study scales' designs (eval/study/design.py): the cpu scale keeps the paper's model
+structure and learning budget, every scale's encoders are equal in capacity, and the stages
+after training read exported policies. Shapes and counts only (jax.eval_shape): nothing trains."""
+from __future__ import annotations
+
+import pytest
+
+from gtrl_common.errors import GTRLError
+
+
+def _design(name: str, overrides: dict | None = None) -> dict:
+    from eval.study import design
+    from eval.study.core import Study
+    from eval.study.scales import scale
+    return design.describe(Study(None, scale(name, overrides)))
+
+
+def test_cpu_scale_keeps_the_papers_structure_and_learning_budget():
+    from eval.study.core import METHODS, Study
+    from eval.study.design import planned_updates
+    from eval.study.scales import scale
+
+    d = _design("cpu")
+    t = d["transformer"]
+    assert t["grid"] == [8, 8] and t["blocks"] >= 2 and t["heads"] >= 4
+    assert t["tokens"] == 65 and t["goal_token_position"] == 0
+    assert d["image"]["width"] >= 64 and d["image"]["height"] >= 48
+    assert t["patch_px"][0] >= 6 and t["patch_px"][1] >= 8
+    # ViT-SAC differs from GoT-SAC only in the readout (class token) and the goal concat
+    assert t["vit_readout"] == "cls" and t["vit_position_embedding"] == "learned"
+    assert d["capacity"]["within_limit"] and d["capacity"]["max_ratio"] <= 2.0
+    assert d["sac"]["batch_size"] == 32 and d["sac"]["sampled_per_env_step"] == 32
+    study = Study(None, scale("cpu"))
+    assert set(study.layouts) == {"shared", "separate"}
+    for name in METHODS:
+        for layout in study.layouts:
+            cfg = study.method_config(name, layout)
+            assert cfg.model.critic_layout == layout
+            assert planned_updates(cfg) >= 30_000, (name, layout)
+    for name in ("got_sac", "vit_sac"):      # the paper's central comparison: >= 5 seeds
+        assert d["methods"][name]["seeds"] >= 5
+    # goals: d_hat spans [0.1, 0.8]; the office loop's legs (straight 3.6-6.8 m, paths up to
+    # 7.7 m) lie inside the training range
+    g = d["goals"]
+    assert g["d_hat_at_start"][0] <= 0.1 and g["d_hat_at_start"][1] >= 0.8
+    assert g["min_m"] <= 3.6 and g["max_m"] >= 7.7
+    assert d["relaxed"], "the cpu scale says what it relaxes"
+
+
+def test_demo_and_smoke_baselines_are_equal_in_capacity():
+    """Every encoder within 2x of every other in parameters (the demo's ConvNet was 756 against
+    the transformers' 12.8 k)."""
+    for name in ("demo", "cpu"):
+        counts = _design(name)["params"]
+        n = [v["encoder"] for v in counts.values()]
+        assert max(n) <= 2 * min(n), (name, counts)
+
+
+def test_planned_updates_counts_the_warm_up():
+    from train import train_config as tc
+
+    from eval.study.design import planned_updates
+    cfg = tc.build(tc.preset("paper"), {"total_steps": 1000, "chunk_steps": 100})
+    assert planned_updates(cfg) == 1000          # learning_starts 1: from the first step
+    cfg = tc.build(tc.preset("paper"), {"total_steps": 1000, "chunk_steps": 100, "num_envs": 4,
+                                        "updates_per_step": 2, "learning_starts": 9})
+    assert planned_updates(cfg) == (250 - 3 + 1) * 2      # ready after the 3rd vector step
+
+
+def test_method_seeds_and_layouts_are_checked():
+    from eval.study.core import Study
+    from eval.study.scales import scale
+
+    sc = scale("cpu", {"method_seeds.gtrl": 2})
+    assert Study(None, sc).method_config("gtrl").seeds == 2
+    assert Study(None, sc).method_config("got_sac").seeds == sc.seeds
+    with pytest.raises(GTRLError, match="layouts"):
+        scale("cpu", {"layouts": ["shared", "both"]})
+    with pytest.raises(GTRLError, match="method_seeds"):
+        scale("cpu", {"method_seeds.dqn": 2})
+
+
+def test_alpha_settled_rule():
+    import numpy as np
+
+    from eval.study.stages import alpha_settled
+    flat = np.tile(np.r_[np.geomspace(1.0, 0.1, 12), np.full(8, 0.1)], (3, 1))
+    assert alpha_settled(flat)["alpha_settled"]
+    falling = np.tile(np.geomspace(1.0, 0.01, 20), (3, 1))
+    res = alpha_settled(falling)
+    assert not res["alpha_settled"] and res["alpha_change_last_quarter"] > 0.2
+
+
+def test_a_run_without_checkpoints_is_read_from_its_exported_policies(tmp_path):
+    """A study folder whose runs kept only config.json, the metrics and policies/ (as
+    committed, or copied to another machine) resumes the stages after training: the run counts
+    as trained (no training starts) and its agents are the exported weights."""
+    import jax
+    import numpy as np
+
+    from eval.study.core import POLICIES, Study, agents, exported, write_json
+    from eval.study.scales import scale
+    from gtrl_jax.export import export_policy
+    from gtrl_jax.networks import make_networks
+
+    study = Study(tmp_path / "s", scale("smoke"), progress=False)
+    study.open()
+    cfg = study.method_config("got_sac")
+    run = study.out / "runs" / "shared" / "got_sac"
+    (run / POLICIES).mkdir(parents=True)
+    write_json(run / "config.json", {**cfg.to_dict(), "_preset": "smoke"})
+    nets = make_networks(cfg.model, cfg.image_shape)
+    made = [nets.init(jax.random.PRNGKey(a)) for a in range(cfg.seeds)]
+    for a, p in enumerate(made):
+        export_policy(p, cfg.model, run / POLICIES / f"agent_{a}.npz", cfg.env)
+    assert not exported(run, cfg)                 # no manifest yet: not finished
+    write_json(run / POLICIES / "manifest.json",
+               {"agents": cfg.seeds, "chunk": cfg.num_chunks - 1, "env_steps": cfg.total_steps,
+                "num_chunks": cfg.num_chunks,
+                "files": [f"agent_{a}.npz" for a in range(cfg.seeds)]})
+    assert exported(run, cfg)
+    assert study.method_run("got_sac") == run and not (run / "checkpoints").exists()
+    got = agents(run)
+    assert len(got) == cfg.seeds
+    for (params, c), want in zip(got, made):
+        assert c.model == cfg.model and set(params) == {"encoder", "actor"}
+        for a, b in zip(jax.tree_util.tree_leaves(params["encoder"]),
+                        jax.tree_util.tree_leaves(want["encoder"])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a longer run of the same name is not finished by these files
+    longer = study.method_config("got_sac")
+    from gtrl_common import dataclass_flags
+    assert not exported(run, dataclass_flags.replace(longer, total_steps=cfg.total_steps * 2))
