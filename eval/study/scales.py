@@ -111,6 +111,32 @@ _TINY = dict(grid=(4, 4), dim=8, blocks=1, heads=1, head_dim=8, mlp_dim=16,
              actor_hidden=(16, 16), critic_hidden=(16, 8), conv_channels=(4, 8), conv_kernel=3,
              goal_embed_dim=8)
 NEAR_GOALS = dict(goal_min_distance=1.0, goal_max_distance=3.0)
+# What the cpu scale gives up against the paper to train on a CPU, in the issue's order of
+# what to keep (the GoT structure and >= 30 k updates first; GoT-SAC vs ViT-SAC under both
+# layouts with 5 seeds next; then the other methods; the ablation last).
+CPU_RELAXED = (
+    "images 64x48 grey (the authors' code's grey, not the paper's 160x120 RGB): 8x6 px "
+    "patches of the paper's 8x8 grid",
+    "transformer width D = 16, 4 heads x 4, MLP 64 (paper code: D = 32, 4 heads x 64, MLP "
+    "2048): the structure (8x8 grid, 2 blocks, 4 heads, goal token at position 0) is kept",
+    "ConvNet 2 convs (8, 32), kernel 5, stride 3 (code: 16/64/256, k5 s2), sized to the "
+    "transformers' parameter count; the separate critic uses the same ConvNet",
+    "32,768 SAC updates (= env steps) per agent at batch 32, not 100 k",
+    "shared layout with 2 encoder passes per update (TrainConfig.two_encoder_passes: the "
+    "next action from the target encoder's latent of s', the actor loss on the critic's "
+    "latent of s): 1.9x fewer CPU seconds per update than 4 passes",
+    "goals 1-8 m with lambda = 10 m (code: >= 6 m, lambda = 15 m) and 150 steps per episode "
+    "(paper: 200)",
+    "ConvNet-SAC and GTRL 2 seeds per layout (GoT-SAC and ViT-SAC 5)",
+    "evaluation 10 seeds x 20 episodes (paper: 20 x 50); generalisation in the office and "
+    "2 procedural worlds",
+    "ablation: GTRL with 4/8 heads x 2/4 blocks, 1 seed x 8,192 updates each (paper: "
+    "3 x 3 combinations, full runs)",
+    "the 150-minute budget: with both critic layouts the study is about 7 h on 2 cores "
+    "(projected from measured chunk costs: 28 ms CPU per agent update in the shared layout, "
+    "70 ms in the separate one); run it in pieces with --budget-minutes (it resumes), or "
+    "--set layouts=shared for about 150 min",
+)
 
 SCALES = {
     "smoke": StudyScale(
@@ -140,15 +166,17 @@ SCALES = {
         name="cpu", preset="paper", seeds=5, total_steps=32_768, parallel_methods=2,
         env=dict(image_width=64, image_height=48, channels=1, max_steps=150, lambda_goal=10.0,
                  goal_min_distance=1.0, goal_max_distance=8.0),
-        train=dict(num_envs=8, updates_per_step=8, chunk_steps=1_024, checkpoint_every=4,
-                   keep_checkpoints=2),
+        train=dict(num_envs=8, updates_per_step=8, chunk_steps=1_024, checkpoint_every=2,
+                   keep_checkpoints=2, two_encoder_passes=True),
         model=dict(grid=(8, 8), dim=16, blocks=2, heads=4, head_dim=4, mlp_dim=64,
-                   goal_embed_dim=16, conv_channels=(8, 16, 16), conv_kernel=5),
-        layouts=("shared", "separate"),
+                   goal_embed_dim=16, conv_channels=(8, 32), conv_kernel=5, conv_stride=3),
+        layouts=("shared", "separate"), method_seeds={"convnet_sac": 2, "gtrl": 2},
         demo_episodes=200, pretrain_epochs=40, eval_seeds=10, eval_episodes=20,
         perturb_seeds=10, perturb_episodes=20, ablation_heads=(4, 8),
-        ablation_blocks=(2, 4), ablation_steps=8_192, general_seeds=5,
-        general_episodes=20, loop_repetitions=10),
+        ablation_blocks=(2, 4), ablation_steps=8_192, general_worlds=("office", "procedural:1",
+                                                                      "procedural:2"),
+        general_seeds=5, general_episodes=20, loop_repetitions=10,
+        relaxed=CPU_RELAXED),
     "paper": StudyScale(name="paper", preset="paper", seeds=5, total_steps=100_000),
 }
 
@@ -165,7 +193,8 @@ def scale(name: str, overrides: dict | None = None) -> StudyScale:
     changes, fields = {}, {f.name: f for f in dataclasses.fields(StudyScale)}
     for key, value in (overrides or {}).items():
         group, _, field = key.rpartition(".")
-        if group in _DICTS:
+        if group in _DICTS:              # (a JSON / command-line list is a config tuple)
+            value = tuple(value) if isinstance(value, list) else value
             changes[group] = {**changes.get(group, getattr(base, group)), field: value}
             continue
         if group or key not in fields or key == "name":
