@@ -81,14 +81,20 @@ def test_method_seeds_and_layouts_are_checked():
 
 
 def test_alpha_settled_rule():
+    """Settled = log alpha drifts at well under Adam's full rate (alpha_lr per update) over
+    the last quarter; a short run at full rate is not settled however small its change."""
     import numpy as np
 
     from eval.study.stages import alpha_settled
-    flat = np.tile(np.r_[np.geomspace(1.0, 0.1, 12), np.full(8, 0.1)], (3, 1))
-    assert alpha_settled(flat)["alpha_settled"]
-    falling = np.tile(np.geomspace(1.0, 0.01, 20), (3, 1))
-    res = alpha_settled(falling)
-    assert not res["alpha_settled"] and res["alpha_change_last_quarter"] > 0.2
+    updates = np.arange(1, 21) * 1000
+    falling = np.tile(np.exp(-1e-4 * updates), (3, 1))            # Adam's full rate
+    res = alpha_settled(falling, updates, 1e-4)
+    assert not res["alpha_settled"] and abs(res["alpha_drift_rate"] - 1.0) < 1e-6
+    hovering = np.tile(np.r_[np.exp(-1e-4 * updates[:12]), np.full(8, np.exp(-1.2))], (3, 1))
+    hovering[:, -1] *= 1.05                                       # noise around the level
+    assert alpha_settled(hovering, updates, 1e-4)["alpha_settled"]
+    short = np.tile(np.exp(-1e-4 * np.arange(1, 4) * 31), (2, 1))   # 93 updates: tiny change
+    assert not alpha_settled(short, np.arange(1, 4) * 31, 1e-4)["alpha_settled"]
 
 
 def test_a_run_without_checkpoints_is_read_from_its_exported_policies(tmp_path):
@@ -131,3 +137,18 @@ def test_a_run_without_checkpoints_is_read_from_its_exported_policies(tmp_path):
     longer = study.method_config("got_sac")
     from gtrl_common import dataclass_flags
     assert not exported(run, dataclass_flags.replace(longer, total_steps=cfg.total_steps * 2))
+
+
+def test_the_relaxed_text_does_not_make_another_study(tmp_path):
+    """A study folder resumes when only the scale's description of what it relaxes changed
+    (the sizes decide what a study is, not their wording)."""
+    import dataclasses
+
+    from eval.study.core import Study
+    from eval.study.scales import scale
+
+    sc = scale("smoke")
+    Study(tmp_path / "s", sc).open()
+    Study(tmp_path / "s", dataclasses.replace(sc, relaxed=("reworded",))).open()
+    with pytest.raises(GTRLError, match="another study"):
+        Study(tmp_path / "s", dataclasses.replace(sc, seeds=3)).open()

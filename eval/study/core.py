@@ -66,8 +66,9 @@ class Study:
             if isinstance(saved.get("sizes"), dict):
                 saved["sizes"] = {**{k: v for k, v in defaults.items() if k not in saved["sizes"]},
                                   **saved["sizes"]}
-                for settings in (saved, mine):  # how the runs are scheduled, not what they are
-                    settings["sizes"].pop("parallel_methods", None)
+                for settings in (saved, mine):  # how the runs are scheduled and described,
+                    settings["sizes"].pop("parallel_methods", None)    # not what they are
+                    settings["sizes"].pop("relaxed", None)
             if saved != mine:
                 diff = [k for k in mine if saved.get(k) != mine[k]]
                 raise GTRLError(f"{self.out} holds another study ({', '.join(diff)} differ: "

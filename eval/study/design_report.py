@@ -64,8 +64,9 @@ def layout_blocks(methods: dict) -> list:
         return []
     out = [("h", "Critic layouts"),
            ("p", "Every SAC method trained under each critic layout: " + "; ".join(
-               f"{k}: {LAYOUT_LABELS[k]}" for k in by) + ". alpha settled = the seed-median "
-               "temperature moved by less than 20 % over the last quarter of the run.")]
+               f"{k}: {LAYOUT_LABELS[k]}" for k in by) + ". alpha settled = over the last quarter "
+               "of the run the seed-median log alpha drifted at under a quarter of Adam's full "
+               "rate (alpha_lr per update): a still-falling alpha is not settled.")]
     rows = []
     for layout, records in by.items():
         for name, r in records.items():

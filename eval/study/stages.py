@@ -78,9 +78,10 @@ def _run_record(study: Study, layout: str, name: str, run) -> dict:
     from train.run_log import read_csv
 
     c = curve_lib.seed_curves(run)
-    updates = _updates_per_chunk(read_csv(f"{run}/metrics.csv"), study.method_config(name, layout))
+    cfg = study.method_config(name, layout)
+    updates = _updates_per_chunk(read_csv(f"{run}/metrics.csv"), cfg)
     alpha = _per_seed_column(run, "alpha", c)
-    settle = alpha_settled(alpha)
+    settle = alpha_settled(alpha, updates, cfg.alpha_lr)
     return {"run": str(run), "layout": layout, "seeds": int(c["success"].shape[0]),
             "summary": curve_lib.summary(c), "updates_per_agent": int(updates[-1]),
             "final_alpha": alpha[:, -1].tolist(), **settle,
@@ -111,16 +112,21 @@ def _per_seed_column(run, key: str, curves: dict) -> np.ndarray:
     return out
 
 
-def alpha_settled(alpha, tail: float = 0.25, tolerance: float = 0.2) -> dict:
-    """Whether the temperature settled: over the last `tail` of the chunks, the seed-median
-    alpha changed by less than `tolerance` (relative). alpha: (S, C). Adam moves log alpha by
-    at most about alpha_lr per update, so a still-falling alpha fails this test."""
+def alpha_settled(alpha, updates, alpha_lr: float, tail: float = 0.25,
+                  limit: float = 0.25) -> dict:
+    """Whether the temperature settled. alpha: (S, C) per seed and chunk; updates: (C,)
+    cumulative SAC updates per agent. Adam moves log alpha by about alpha_lr per update while
+    the entropy stays on one side of its target, so the seed-median log alpha's change over the
+    last `tail` of the chunks, in units of alpha_lr x the updates in between, is about 1 for a
+    still-falling alpha and about 0 for one that hovers: settled below `limit`."""
     a = np.nanmedian(np.asarray(alpha, float), axis=0)
-    if a.size < 2 or not np.isfinite(a[[0, -1]]).all():
-        return {"alpha_settled": False, "alpha_change_last_quarter": None}
-    start = a[min(a.size - 2, int(round((1 - tail) * (a.size - 1))))]
-    change = float(abs(a[-1] / start - 1.0)) if start > 0 else math.inf
-    return {"alpha_settled": bool(change < tolerance), "alpha_change_last_quarter": change}
+    u = np.asarray(updates, float)
+    if a.size < 2 or not np.isfinite(a[[0, -1]]).all() or not (a > 0).all():
+        return {"alpha_settled": False, "alpha_drift_rate": None}
+    k = min(a.size - 2, int(round((1 - tail) * (a.size - 1))))
+    span = (u[-1] - u[k]) * alpha_lr
+    rate = float(abs(np.log(a[-1]) - np.log(a[k])) / span) if span > 0 else math.inf
+    return {"alpha_settled": bool(rate < limit), "alpha_drift_rate": rate}
 
 
 def methods(study: Study) -> dict:
