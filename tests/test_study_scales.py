@@ -152,3 +152,45 @@ def test_the_relaxed_text_does_not_make_another_study(tmp_path):
     Study(tmp_path / "s", dataclasses.replace(sc, relaxed=("reworded",))).open()
     with pytest.raises(GTRLError, match="another study"):
         Study(tmp_path / "s", dataclasses.replace(sc, seeds=3)).open()
+
+
+def test_run_record_reads_updates_and_alpha_from_the_run_log(tmp_path):
+    """The methods stage's per-run record: updates per agent from the log's updates/s over
+    steps/s, alpha per seed and chunk, and the curves against env steps and updates."""
+    import csv
+
+    import numpy as np
+
+    from eval.study.core import Study
+    from eval.study.scales import scale
+    from eval.study.stages import _run_record
+    from train.run_log import COLUMNS, SEED_COLUMNS
+
+    study = Study(tmp_path / "s", scale("smoke"))
+    cfg = study.method_config("got_sac")              # chunks of 100 env steps, 2 envs
+    run = tmp_path / "run"
+    run.mkdir()
+    per_chunk_updates = [49, 50]
+    alpha = [[0.99, 0.98], [0.995, 0.985]]             # [seed][chunk]
+    with open(run / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, COLUMNS)
+        w.writeheader()
+        for c, u in enumerate(per_chunk_updates):
+            w.writerow({k: 0 for k in COLUMNS} | {"chunk": c, "env_steps": (c + 1) * 100,
+                                                  "steps_per_s": 400.0, "updates_per_s": 4.0 * u})
+    with open(run / "metrics_per_seed.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, SEED_COLUMNS)
+        w.writeheader()
+        for c in range(2):
+            for s in range(2):
+                w.writerow({k: 0 for k in SEED_COLUMNS} | {
+                    "chunk": c, "seed": s, "env_steps": (c + 1) * 100, "episodes": 2,
+                    "success_rate": 0.5 * c, "return": 1.0 + c, "alpha": alpha[s][c]})
+    r = _run_record(study, "shared", "got_sac", run)
+    assert r["updates_per_agent"] == 99 and r["curves"]["updates"] == [49, 99]
+    assert r["curves"]["env_steps"] == [100, 200] and r["seeds"] == 2
+    assert r["final_alpha"] == [0.98, 0.985]
+    assert np.allclose(r["curves"]["alpha"], alpha)
+    assert r["summary"]["final_success"] == 0.5
+    assert not r["alpha_settled"]          # it fell at nearly Adam's full rate for 50 updates
+    assert cfg.chunk_steps == 100
