@@ -103,6 +103,8 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
                              _pct(efficiency(t[a], t[c])), "–", paper])
         b.append(("table", ["training efficiency (AUC ratio − 1)", "ours [95 % CI]",
                             "P(A > B) over seeds [CI]", "paper"], rows))
+    from eval.study.design_report import design_blocks, layout_blocks
+    b += design_blocks(meta) + layout_blocks(results.get("methods", {}))
     if "boxplot" in results:
         from eval.study import stats, verdict
         r = results["boxplot"]
