@@ -255,3 +255,12 @@ def test_an_empty_file_as_out_folder_is_called_a_file(tmp_path, capsys):
     (tmp_path / "void").mkdir()
     assert check_new_folder(tmp_path / "void", "x") == tmp_path / "void"
     assert check_new_folder(tmp_path / "new", "x") == tmp_path / "new"
+
+
+def test_study_force_and_set_may_be_repeated():
+    from cli.main import build_parser
+    args = build_parser().parse_args(["study", "--out", "x", "--force", "attention",
+                                      "--force", "perturbation", "boxplot",
+                                      "--set", "seeds=2", "--set", "total_steps=100"])
+    assert args.force == ["attention", "perturbation", "boxplot"]
+    assert args.set == ["seeds=2", "total_steps=100"]

@@ -32,14 +32,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--stages", nargs="+", default=list(STAGE_ORDER), metavar="STAGE",
                         help=f"stages to run, of {', '.join(STAGE_ORDER)}")
     parser.add_argument("--world", default="lab", help="training world of the methods")
-    parser.add_argument("--force", nargs="+", default=[], metavar="STAGE",
+    parser.add_argument("--force", nargs="+", action="extend", default=[], metavar="STAGE",
                         help="redo these stages even if they are finished (their evaluations "
                              "run again; training runs in OUT/runs are kept: delete one to "
-                             "train it again)")
+                             "train it again); repeating the flag adds stages")
     parser.add_argument("--budget-minutes", type=float, default=None,
                         help="stop (with checkpoints) when this much time has passed; run the "
                              "same command again to continue (the paper scale's GPU calls)")
-    parser.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar="FIELD=VALUE",
                         help="change the scale's sizes, e.g. --set total_steps=20000 seeds=3 "
                              "env.max_steps=150 (the report names every change)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
