@@ -34,15 +34,20 @@ def _modules():
             yield name.removesuffix(".__init__"), path
 
 
-def _imports(path):
-    """Absolute module names imported anywhere in the file (relative imports are not used)."""
+def _imports(path, ours=None):
+    """Absolute module names imported anywhere in the file (relative imports are not used).
+    `from pkg import sub` of a module `pkg.sub` in `ours` counts as importing pkg.sub alone
+    (the name used is the module's); `from pkg import name` of anything else counts as pkg."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
-            out |= {f"{node.module}.{a.name}" for a in node.names}
+            named = {f"{node.module}.{a.name}" for a in node.names}
+            modules = named & ours if ours is not None else set()
+            out |= named
+            if ours is None or modules != named:
+                out.add(node.module)
     return out
 
 
@@ -50,8 +55,8 @@ def _layer(module: str) -> str:
     return module.split(".")[0]
 
 
-GRAPH = {name: _imports(path) for name, path in _modules()}
-OURS = {name for name in GRAPH}
+OURS = {name for name, _ in _modules()}
+GRAPH = {name: _imports(path, OURS) for name, path in _modules()}
 
 
 @pytest.mark.parametrize("module", sorted(GRAPH))
@@ -75,8 +80,7 @@ def test_robot_runtime_is_numpy_and_stdlib_only():
 
 
 def test_no_import_cycles_between_modules():
-    edges = {m: {i for i in GRAPH[m] if i in OURS and i != m and not m.startswith(i + ".")}
-             for m in GRAPH}
+    edges = {m: {i for i in GRAPH[m] if i in OURS and i != m} for m in GRAPH}
     state, stack = {}, []
 
     def visit(m):
