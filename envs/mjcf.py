@@ -81,9 +81,12 @@ def world_to_mjcf(world: World, timestep: float, footprint: tuple[float, float])
 
 def build_model(world: World, timestep: float, footprint: tuple[float, float]):
     """(mujoco.MjModel, mjx.Model, robot body id) for `world`."""
+    import jax
     import mujoco
     from envs.mjx_import import mjx
 
     mj_model = mujoco.MjModel.from_xml_string(world_to_mjcf(world, timestep, footprint))
     robot_body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "robot")
-    return mj_model, mjx.put_model(mj_model), robot_body
+    # This process's own device: mjx's default, jax.devices()[0], belongs to process 0 in a
+    # multi-process run, and other processes cannot compile programs that close over it.
+    return mj_model, mjx.put_model(mj_model, device=jax.local_devices()[0]), robot_body

@@ -100,7 +100,7 @@ class NavEnv:
     def _initial_data(self):
         mj_data = mujoco.MjData(self.mj_model)
         mujoco.mj_forward(self.mj_model, mj_data)
-        return mjx.put_data(self.mj_model, mj_data)
+        return mjx.put_data(self.mj_model, mj_data, device=jax.local_devices()[0])  # (mjcf.py)
 
     # ------------------------------------------------------------------ sizes (Brax API)
     @property

@@ -205,7 +205,8 @@ class Checkpoints:
             except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
                 _remove_partial(self.directory, chunk)
                 raise _save_error(self.directory / str(chunk), e, noise.getvalue()) from None
-        write_checksums(self.directory / str(chunk))
+        if jax.process_index() == 0:     # once, after every process's shards are in
+            write_checksums(self.directory / str(chunk))
 
     def _verify(self, chunk: int, items: tuple[str, ...]) -> None:
         problem = verify_checksums(self.directory / str(chunk), items + ("meta",))

@@ -73,7 +73,8 @@ class RunLock:
     never blocks; a second live process on the same folder gets one GTRLError."""
 
     def __init__(self, out):
-        self.path = pathlib.Path(out) / ".gtrl.lock"
+        from train import distributed
+        self.path = pathlib.Path(out) / distributed.lock_name()
         self._fd = None
 
     def __enter__(self):
@@ -168,7 +169,7 @@ def train(cfg, out_dir, resume: bool = False, init_path=None, stop_after: int | 
 def _train_locked(cfg, out, prog, resume, init_params, init_path, stop_after, preset, deadline):
     import jax
 
-    from train import checkpoint, loop
+    from train import checkpoint, distributed, loop
     from train import run_log
 
     lead = jax.process_index() == 0
@@ -216,6 +217,8 @@ def _train_locked(cfg, out, prog, resume, init_params, init_path, stop_after, pr
                 last = chunk == cfg.num_chunks - 1
                 if deadline is not None and time.monotonic() > deadline and not stop.signal:
                     stop.signal = "time budget"
+                if distributed.agree_any(stop.signal is not None) and stop.signal is None:
+                    stop.signal = "another process's stop request"   # all save, all stop
                 stopping = (stop_after is not None and chunk + 1 - start >= stop_after) \
                     or stop.signal is not None
                 every = cfg.checkpoint_every and (chunk + 1) % cfg.checkpoint_every == 0

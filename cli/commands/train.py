@@ -7,6 +7,8 @@
     gtrl train --preset demo --out runs/dr --randomize --env.dr-hue 0.15   # domain randomisation
     gtrl train --preset fast --out runs/lr --seeds 8 --sweep actor_lr=1e-3,3e-4 critic_lr=1e-3,3e-4
         # 4 learning-rate combinations x 2 agents in one vmapped program (RUN/sweep.csv)
+    gtrl train --preset smoke --out runs/mp --seeds 2 --coordinator 127.0.0.1:7777 \
+        --num-processes 2 --process-id 0      # and --process-id 1 in a second shell
 
 RUN/ holds config.json (the resolved TrainConfig), metrics.csv, metrics_per_seed.csv, tb/,
 learning_curve.png and checkpoints/ (see train/run.py, train/run_log.py, train/checkpoint.py).
@@ -49,8 +51,20 @@ def add_arguments(parser) -> None:
                         help="print the resolved configuration (preset + flags) as JSON and exit "
                              "without creating anything")
     parser.add_argument("--distributed", action="store_true",
-                        help="multi-host: call jax.distributed.initialize() first (run the same "
-                             "command on every host; coordinator from the cluster environment)")
+                        help="multi-process training (one process per host or device, the same "
+                             "command in each): seeds (else envs) sharded over the devices of all "
+                             "processes; the processes find each other through --coordinator/"
+                             "--num-processes/--process-id or the cluster's variables (SLURM, "
+                             "Open MPI, TPU); see train/distributed.py")
+    parser.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                        help="(implies --distributed) address of process 0 and a free port on it")
+    parser.add_argument("--num-processes", type=int, default=None, metavar="N",
+                        help="(implies --distributed) processes of the run")
+    parser.add_argument("--process-id", type=int, default=None, metavar="I",
+                        help="(implies --distributed) this process's number, 0..N-1")
+    parser.add_argument("--heartbeat-timeout", type=int, default=100, metavar="SECONDS",
+                        help="multi-process: a process silent this long counts as dead and stops "
+                             "the others (a process that exits is noticed at once)")
     dataclass_flags.add_arguments(parser, TrainConfig, skip=("env", "model"))
     dataclass_flags.add_arguments(parser, EnvConfig, prefix="env.")
     dataclass_flags.add_arguments(parser, ModelConfig, prefix="model.")
@@ -114,17 +128,37 @@ def resolve(args):
 
 
 def run(args) -> int:
-    from train.run import train
+    from train import distributed
 
+    multi = args.distributed or any(getattr(args, k) is not None for k in
+                                    ("coordinator", "num_processes", "process_id"))
+    if multi and not args.print_config and not os.environ.get(distributed.CHILD_ENV):
+        return distributed.supervise(args.argv)     # the training runs in a child
     cfg, resume = resolve(args)
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=1))
         return 0
-    if args.distributed:
-        import jax
-        jax.distributed.initialize()
+    if not multi:
+        return _train(args, cfg, resume)
+    distributed.watch_parent()
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                           heartbeat_timeout=args.heartbeat_timeout)
+    try:
+        return _train(args, cfg, resume, lead=distributed.is_lead())
+    except (GTRLError, OSError, KeyboardInterrupt) as e:
+        code = 2 if isinstance(e, GTRLError) else 130 if isinstance(e, KeyboardInterrupt) else 1
+        print(f"gtrl train: error: process {distributed.process_index()}: "
+              f"{e if str(e) else type(e).__name__}", file=sys.stderr)
+        distributed.exit_now(code)       # the others see a dead process and stop
+
+
+def _train(args, cfg, resume, lead: bool = True) -> int:
+    from train.run import train
+
     summary = train(cfg, args.out, resume=resume, init_path=args.init,
                     stop_after=args.stop_after, preset=args.preset or "paper")
+    if not lead:             # process 0 reports for a multi-process run
+        return 130 if summary and "stopped_by" in summary else 0
     if summary and "stopped_by" in summary:
         print(f"gtrl train: {summary['stopped_by']}: stopped after chunk {summary['chunk']} with "
               f"a checkpoint; continue with `gtrl train --out {args.out} --resume`",
