@@ -45,7 +45,8 @@ compile_cache.enable()
 
 # The longest files start first (make test keeps this order: --no-loadscope-reorder), so that
 # with pytest-xdist they do not end alone.
-LONG_FIRST = ("test_study.py", "test_planner.py", "test_train.py", "test_run_folders.py",
+LONG_FIRST = ("test_study.py", "test_distributed.py", "test_planner.py", "test_train.py",
+              "test_run_folders.py",
               "test_readme.py", "test_loop_navigation.py", "test_export.py", "test_pretrain.py",
               # the longest files of the quick tier (-m "not slow"), so that no worker idles
               "test_networks.py", "test_env.py", "test_encoders.py", "test_losses.py")

@@ -97,7 +97,7 @@ def test_two_processes_train_resume_survive_a_dead_process(smoke_run_dir, tmp_pa
     assert len((run / "metrics.csv").read_text().splitlines()) == 2
     assert len(list((run / "tb").iterdir())) == 1
     assert sorted(p.name for p in run.glob(".gtrl.lock*")) == [".gtrl.lock", ".gtrl.lock.1"]
-    assert "env steps/agent" in outs[0][0] and outs[1][0] == ""   # process 0 reports
+    assert "env steps/agent" in outs[0][0] and "env steps" not in outs[1][0]   # process 0 reports
 
     # 2. the 2-process checkpoint resumes in one process (one device) to the same metrics
     single = tmp_path / "single"

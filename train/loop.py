@@ -19,11 +19,12 @@ Several devices: a Mesh ("seed", "env") shards the seed axis over as many device
 `seeds` and the env axis (envs and their replay streams) over the rest; an agent's params live
 on its seed shard (replicated over its env shards, so env sharding parallelises env steps,
 not SAC updates). XLA's SPMD partitioner turns replay sampling into local gathers plus a small
-all-reduce of the sampled batch (no all-gather of the frames). Multi-host: call
-`jax.distributed.initialize()` on every host before building the Program (`gtrl train
---distributed`); the mesh then spans `jax.devices()` of all hosts, the state is created
-directly on its shards (jit with out_shardings), orbax saves each host's shards, metrics are
-all-gathered and only process 0 writes logs. (Multi-host is untested: no such machine here.)
+all-reduce of the sampled batch (no all-gather of the frames). Several processes (hosts):
+train/distributed.py connects them before the Program is built (`gtrl train --distributed`);
+the mesh then spans `jax.devices()` of all processes, the state is created directly on its
+shards (jit with out_shardings), orbax saves each process's shards, metrics are all-gathered
+and only process 0 writes logs. tests/test_distributed.py runs it with 2 CPU processes on
+one machine (gloo collectives); several hosts and GPUs have not been run.
 """
 from __future__ import annotations
 
