@@ -26,8 +26,6 @@ from conftest import SMOKE
 from train import checkpoint
 from train.run import train
 
-pytestmark = pytest.mark.slow
-
 ROOT = pathlib.Path(__file__).parents[1]
 TIMING = {"steps_per_s", "updates_per_s", "wall_s"}
 FLAGS = ["--preset", "smoke", "--seeds", str(SMOKE.seeds), "--no-progress"]
@@ -79,6 +77,7 @@ def same(rows, reference):
             assert a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-4, nan_ok=True), (k, a, b)
 
 
+@pytest.mark.slow
 def test_two_processes_train_resume_survive_a_dead_process(smoke_run_dir, tmp_path):
     reference = per_seed(smoke_run_dir["dir"])
     run = tmp_path / "mp"
@@ -132,3 +131,30 @@ def test_two_processes_train_resume_survive_a_dead_process(smoke_run_dir, tmp_pa
     assert codes == [0, 0], outs
     same(per_seed(run), reference)
     assert checkpoint.Checkpoints(run, read_only=True).steps() == [0, 1]
+
+
+# The report JAX's runtime printed on this machine when process 1 of 2 was killed (abridged).
+ABORT = """E1221 13:25:25.134984   17075 coordination_service.cc:1549] [1210] Use error polling to propagate the following error to all tasks: UNAVAILABLE: The following tasks are unhealthy (stopped sending heartbeats):
+1
+The tasks have crashed. Check the task logs for an earlier error.
+F1221 13:25:25.142322   17086 client.h:80] Terminating process because the JAX distributed service detected fatal errors. This most likely indicates that another task died
+*** Check failure stack trace: ***
+"""
+
+
+def test_flags_and_abort_report():
+    from gtrl_common.errors import GTRLError
+    from train import distributed
+    with pytest.raises(GTRLError, match="go together"):
+        distributed.initialize("127.0.0.1:1234", None, None)
+    with pytest.raises(GTRLError, match="HOST:PORT"):
+        distributed.initialize("127.0.0.1", 2, 0)
+    with pytest.raises(GTRLError, match="--process-id must be in 0..1"):
+        distributed.initialize("127.0.0.1:1234", 2, 2)
+    assert distributed.parse_coordinator("node-7:0999") == "node-7:999"
+    assert distributed._abort_reason(ABORT, -6).startswith("process 1 of the multi-process run")
+    assert "coordinator" in distributed._abort_reason(ABORT.split("\n", 3)[3], -6)
+    assert distributed._abort_reason("", -9) == "the training process ended by signal 9"
+    lost = "gtrl-distributed: lost a peer: Gloo AllGather failed: Connection closed by peer\n"
+    assert "(Gloo AllGather failed" in distributed._abort_reason(lost, 3)
+    assert distributed._abort_reason(lost + ABORT, 3).startswith("process 1 of")

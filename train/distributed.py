@@ -19,9 +19,10 @@ A process that dies: JAX's coordination service notices at once when its connect
 (else after `heartbeat_timeout` seconds without a heartbeat) and aborts every other process
 from a C++ thread. So that this ends in one clear line instead of a C++ stack trace,
 `--distributed` runs the training in a child process (`supervise`) that passes its output
-through and turns such an abort into one `error:` line naming the process that stopped; a
-process that fails on its own (a GTRLError, an I/O error) prints its error and exits at once
-(`exit_now`), which the others see as a dead task. The run folder keeps its newest finished
+through and turns such an abort (or a collective that failed first: `lost_peer`) into one
+`error:` line naming the process that stopped; a process that fails on its own (a GTRLError,
+an I/O error) prints its error and exits at once (`exit_now`), which the others see as a dead
+task. The run folder keeps its newest finished
 checkpoint: the same command with `--resume` continues.
 """
 from __future__ import annotations
@@ -35,6 +36,10 @@ from gtrl_common.errors import GTRLError
 
 CHILD_ENV = "GTRL_DISTRIBUTED_CHILD"    # set in the supervised training process
 _FATAL = "JAX distributed service detected fatal errors"
+_LOST = "gtrl-distributed: lost a peer:"     # the child's note to its supervisor
+# how a collective or the coordination service fails when another process is gone
+_PEER_LOSS = re.compile(r"Gloo|Connection (closed|reset)|Broken pipe|coordination|"
+                        r"DEADLINE_EXCEEDED|UNAVAILABLE|NCCL", re.IGNORECASE)
 
 
 def process_index() -> int:
@@ -90,8 +95,8 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                                    initialization_timeout=init_timeout,
                                    heartbeat_timeout_seconds=heartbeat_timeout)
     except ValueError as e:       # no cluster environment found
-        raise GTRLError(f"--distributed: {e}; pass --coordinator HOST:PORT --num-processes N "
-                        f"--process-id I") from None
+        raise GTRLError(f"--distributed: no cluster environment found ({str(e).rstrip('.')}); "
+                        f"pass --coordinator HOST:PORT --num-processes N --process-id I") from None
     except RuntimeError as e:
         raise GTRLError(f"--distributed: cannot join the other processes "
                         f"({str(e).splitlines()[0][:300]})") from None
@@ -127,6 +132,22 @@ def watch_parent() -> None:
     threading.Thread(target=watch, daemon=True, name="gtrl-watch-parent").start()
 
 
+def lost_peer(error: BaseException) -> None:
+    """End this process after an unexpected exception: a collective that failed because
+    another process is gone is reported once, by the supervisor (after a pause in which the
+    runtime's own abort, which names that process, usually arrives); anything else is a bug
+    and keeps its traceback."""
+    import time
+    import traceback
+    text = (str(error).strip().splitlines() or [type(error).__name__])[0][:300]
+    if not _PEER_LOSS.search(f"{type(error).__name__} {error}"):
+        traceback.print_exc()
+        exit_now(1)
+    print(f"{_LOST} {text}", file=sys.stderr, flush=True)
+    time.sleep(10)
+    exit_now(3)
+
+
 def exit_now(code: int) -> None:
     """End a failed process of a multi-process run at once: a normal exit would wait at
     jax's shutdown barrier for processes that wait for this one in a collective."""
@@ -155,7 +176,8 @@ def supervise(argv: list[str]) -> int:
             lines = (pending + decode(data)).splitlines(keepends=True)
             pending = lines.pop() if lines and not lines[-1].endswith(("\n", "\r")) else ""
             for line in lines:
-                if held or _FATAL in line or re.match(r"[EF]\d{4} .*coordination", line):
+                if held or _FATAL in line or line.startswith(_LOST) \
+                        or re.match(r"[EF]\d{4} .*coordination", line):
                     held.append(line)
                 else:
                     sys.stderr.write(line)
@@ -177,7 +199,7 @@ def supervise(argv: list[str]) -> int:
             signal.signal(s, h)
     thread.join(timeout=5)
     report = "".join(held)
-    if code >= 0 and _FATAL not in report:
+    if code >= 0 and _FATAL not in report and _LOST not in report:
         sys.stderr.write(report)
         return code
     print(f"gtrl train: error: {_abort_reason(report, code)}; this process stopped too. The run "
@@ -194,4 +216,8 @@ def _abort_reason(report: str, code: int) -> str:
     if _FATAL in report:
         return "another process of the multi-process run stopped, or the coordinator (process " \
                "0) is gone"
+    m = re.search(re.escape(_LOST) + r" (.*)", report)
+    if m:
+        return f"another process of the multi-process run stopped or cannot be reached " \
+               f"({m.group(1).strip()})"
     return f"the training process ended by signal {-code}"

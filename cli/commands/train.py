@@ -150,6 +150,8 @@ def run(args) -> int:
         print(f"gtrl train: error: process {distributed.process_index()}: "
               f"{e if str(e) else type(e).__name__}", file=sys.stderr)
         distributed.exit_now(code)       # the others see a dead process and stop
+    except Exception as e:  # noqa: BLE001 - e.g. a collective whose peer is gone
+        distributed.lost_peer(e)
 
 
 def _train(args, cfg, resume, lead: bool = True) -> int:
