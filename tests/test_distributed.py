@@ -57,7 +57,7 @@ def processes(n: int, out, *extra):
             p.communicate()
 
 
-def finish(procs, timeout=240):
+def finish(procs, timeout=600):   # (a safety net: the 2 launches take ~1 min unloaded)
     outs = [p.communicate(timeout=timeout) for p in procs]
     return [p.returncode for p in procs], outs
 

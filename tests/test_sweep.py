@@ -47,6 +47,30 @@ def test_grid_parsing_and_trials():
         sweep.trial_config(sweep.SweepSpec(), sweep.Trial(0, (("gamma", 2.0),)))
 
 
+def test_cli_help_and_spec_errors(tmp_path, capsys):
+    from cli.main import build_parser, main
+    text = build_parser().parse_args(["sweep", "--out", "x"]).parser.format_help()
+    assert "--backend {local,ray}" in text and "Ray task per trial" in text
+    assert "one after another in this process" in text and "[grid]" in text
+    grid = tmp_path / "g.toml"
+    grid.write_text('preset = "smoke"\nseeds = 2\n[grid]\nseed = [0, 1]\n[fixed]\n'
+                    'env.image_width = 16\n')
+    from cli.commands.sweep import spec_from_args
+    args = build_parser().parse_args(["sweep", "--out", str(tmp_path / "o"), "--grid", str(grid)])
+    spec = spec_from_args(args)
+    assert spec.grid == (("seed", (0, 1)),) and spec.fixed == (("env.image_width", 16),)
+    cases = [(["--grid", str(grid), "--seeds", "2"], "drop --seeds"),
+             (["--sweep", "actor_lr"], "NAME=V1,V2"),
+             (["--sweep", "seeds=1,2"], "agents per trial"),
+             (["--resume"], "no sweep.json")]
+    for flags, message in cases:
+        assert main(["sweep", "--out", str(tmp_path / "o"), *flags]) == 2
+        assert message in capsys.readouterr().err
+    grid.write_text("preset = [")
+    assert main(["sweep", "--out", str(tmp_path / "o"), "--grid", str(grid)]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+
+
 def test_stats_iqm_against_hand_values():
     s = sweep._stats("return", [1.0, 2.0, 3.0, 4.0, 100.0, float("nan"), 5.0, 6.0, 7.0])
     # 8 finite values, the middle half (drop 2 each side): 3, 4, 5, 6
@@ -56,6 +80,7 @@ def test_stats_iqm_against_hand_values():
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")   # ray.init starts its processes
 def test_sweep_locally_then_on_ray_resumes_without_rerunning(smoke_run_dir, tmp_path,
                                                             monkeypatch):
     reference = [r for r in rows(smoke_run_dir["dir"] / "metrics_per_seed.csv") if r["chunk"] == "0"]
