@@ -57,7 +57,7 @@ def processes(n: int, out, *extra):
             p.communicate()
 
 
-def finish(procs, timeout=600):   # (a safety net: the 2 launches take ~1 min unloaded)
+def finish(procs, timeout=600):   # (a safety net against a hang)
     outs = [p.communicate(timeout=timeout) for p in procs]
     return [p.returncode for p in procs], outs
 
