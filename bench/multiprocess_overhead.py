@@ -116,8 +116,9 @@ def main(argv=None) -> int:
     for name, r in (("1 process, 2 CPU devices", result["one_process_two_devices"]),
                     ("2 processes, 1 CPU device each", result["two_processes_one_device_each"])):
         print(f"{name:34s} {r['steps_per_s']:9.1f} {r['first_chunk_s']:14.1f} {r['wall_s']:8.1f}")
-    print(f"2 processes are {100 * result['overhead']:+.0f}% slower per step; largest relative "
-          f"difference of the per-seed metrics: {diff:.2g}")
+    print(f"2 processes: {two['steps_per_s'] / one['steps_per_s']:.2f}x the steps/s of 1 process "
+          f"({100 * result['overhead']:+.0f}% time per step); largest relative difference of the "
+          f"per-seed metrics: {diff:.2g}")
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     return 0

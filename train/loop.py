@@ -295,7 +295,16 @@ class Program:
     def chunk_fn(self):
         """state -> (state, metrics): the compiled chunk with this config's schedule."""
         if "chunk" not in self.compiled:
-            self.compiled["chunk"] = jax.jit(self.chunk_program, donate_argnums=0, **self.jit_options)
+            shardings = {}
+            if self.mesh is not None:
+                # The state leaves exactly as init (and a restore) placed them: left to XLA, an
+                # output's sharding comes back normalised (P("seed", "env") over an env axis of
+                # size 1 as P("seed")), which jit counts as new and compiles the chunk again
+                # for the second chunk. The (seeds,) metrics replicated: readable everywhere.
+                state = jax.tree_util.tree_map(lambda a: a.sharding, self.abstract_state())
+                shardings["out_shardings"] = (state, NamedSharding(self.mesh, P()))
+            self.compiled["chunk"] = jax.jit(self.chunk_program, donate_argnums=0, **shardings,
+                                             **self.jit_options)
         return lambda ts, fn=self.compiled["chunk"], sched=self.schedule(): fn(ts, sched)
 
     def run_chunk(self, ts: TrainState):
