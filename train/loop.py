@@ -376,6 +376,8 @@ def get_program(cfg, mesh: Mesh | None = None) -> Program:
 
 
 def to_numpy(x) -> np.ndarray:
+    if isinstance(x, jax.Array) and not x.is_fully_addressable and x.is_fully_replicated:
+        return np.asarray(x.addressable_data(0))       # every process holds all of it
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
         from jax.experimental import multihost_utils
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
