@@ -17,6 +17,7 @@ import json
 import os
 import pathlib
 import platform
+import shlex
 import socket
 import statistics
 import subprocess
@@ -105,7 +106,8 @@ def main(argv=None) -> int:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                             capture_output=True, text=True).stdout.strip()
     result = {"machine": args.machine, "date": time.strftime("%Y-%m-%d"), "commit": commit,
-              "command": "python bench/multiprocess_overhead.py " + " ".join(argv or sys.argv[1:]),
+              "command": shlex.join(["python", "bench/multiprocess_overhead.py",
+                                     *(argv or sys.argv[1:])]),
               "config": {"preset": args.preset, "seeds": args.seeds, "chunks": args.chunks,
                          "chunk_steps": args.chunk_steps},
               "one_process_two_devices": {**one, "wall_s": wall1},
