@@ -16,7 +16,8 @@ between chunks (a signal, a time budget) are agreed by all processes (`agree_any
 all save the same checkpoint and stop together.
 
 A process that dies: JAX's coordination service notices at once when its connection drops
-(else after `heartbeat_timeout` seconds without a heartbeat) and aborts every other process
+(a lost host: after `heartbeat_timeout` seconds without a heartbeat; a live but stuck
+process keeps sending them and is not detected) and aborts every other process
 from a C++ thread. So that this ends in one clear line instead of a C++ stack trace,
 `--distributed` runs the training in a child process (`supervise`) that passes its output
 through and turns such an abort (or a collective that failed first: `lost_peer`) into one

@@ -63,8 +63,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--process-id", type=int, default=None, metavar="I",
                         help="(implies --distributed) this process's number, 0..N-1")
     parser.add_argument("--heartbeat-timeout", type=int, default=100, metavar="SECONDS",
-                        help="multi-process: a process silent this long counts as dead and stops "
-                             "the others (a process that exits is noticed at once)")
+                        help="multi-process: a process whose heartbeats stop this long (a lost "
+                             "host) counts as dead and stops the others (a process that exits "
+                             "is noticed at once)")
     dataclass_flags.add_arguments(parser, TrainConfig, skip=("env", "model"))
     dataclass_flags.add_arguments(parser, EnvConfig, prefix="env.")
     dataclass_flags.add_arguments(parser, ModelConfig, prefix="model.")
