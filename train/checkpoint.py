@@ -251,12 +251,13 @@ class Checkpoints:
             except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
                 _remove_partial(self.directory, chunk)
                 raise _save_error(self.directory / str(chunk), e, noise.getvalue()) from None
-        try:
-            write_checksums(self.directory / str(chunk))
-        except OSError as e:    # an unsealed checkpoint would not be used: do not leave one
-            import shutil
-            shutil.rmtree(self.directory / str(chunk), ignore_errors=True)
-            raise _save_error(self.directory / str(chunk), e, "") from None
+        if jax.process_index() == 0:     # once, after every process's shards are in
+            try:
+                write_checksums(self.directory / str(chunk))
+            except OSError as e:    # an unsealed checkpoint would not be used: do not leave one
+                import shutil
+                shutil.rmtree(self.directory / str(chunk), ignore_errors=True)
+                raise _save_error(self.directory / str(chunk), e, "") from None
 
     def _verify(self, chunk: int, items: tuple[str, ...]) -> None:
         problem = verify_checksums(self.directory / str(chunk), items + ("meta",))

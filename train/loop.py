@@ -19,11 +19,12 @@ Several devices: a Mesh ("seed", "env") shards the seed axis over as many device
 `seeds` and the env axis (envs and their replay streams) over the rest; an agent's params live
 on its seed shard (replicated over its env shards, so env sharding parallelises env steps,
 not SAC updates). XLA's SPMD partitioner turns replay sampling into local gathers plus a small
-all-reduce of the sampled batch (no all-gather of the frames). Multi-host: call
-`jax.distributed.initialize()` on every host before building the Program (`gtrl train
---distributed`); the mesh then spans `jax.devices()` of all hosts, the state is created
-directly on its shards (jit with out_shardings), orbax saves each host's shards, metrics are
-all-gathered and only process 0 writes logs. (Multi-host is untested: no such machine here.)
+all-reduce of the sampled batch (no all-gather of the frames). Several processes (hosts):
+train/distributed.py connects them before the Program is built (`gtrl train --distributed`);
+the mesh then spans `jax.devices()` of all processes, the state is created directly on its
+shards (jit with out_shardings), orbax saves each process's shards, metrics are all-gathered
+and only process 0 writes logs. tests/test_distributed.py runs it with 2 CPU processes on
+one machine (gloo collectives); several hosts and GPUs have not been run.
 """
 from __future__ import annotations
 
@@ -294,7 +295,16 @@ class Program:
     def chunk_fn(self):
         """state -> (state, metrics): the compiled chunk with this config's schedule."""
         if "chunk" not in self.compiled:
-            self.compiled["chunk"] = jax.jit(self.chunk_program, donate_argnums=0, **self.jit_options)
+            shardings = {}
+            if self.mesh is not None:
+                # The state leaves exactly as init (and a restore) placed them: left to XLA, an
+                # output's sharding comes back normalised (P("seed", "env") over an env axis of
+                # size 1 as P("seed")), which jit counts as new and compiles the chunk again
+                # for the second chunk. The (seeds,) metrics replicated: readable everywhere.
+                state = jax.tree_util.tree_map(lambda a: a.sharding, self.abstract_state())
+                shardings["out_shardings"] = (state, NamedSharding(self.mesh, P()))
+            self.compiled["chunk"] = jax.jit(self.chunk_program, donate_argnums=0, **shardings,
+                                             **self.jit_options)
         return lambda ts, fn=self.compiled["chunk"], sched=self.schedule(): fn(ts, sched)
 
     def run_chunk(self, ts: TrainState):
@@ -367,6 +377,8 @@ def get_program(cfg, mesh: Mesh | None = None) -> Program:
 
 
 def to_numpy(x) -> np.ndarray:
+    if isinstance(x, jax.Array) and not x.is_fully_addressable and x.is_fully_replicated:
+        return np.asarray(x.addressable_data(0))       # every process holds all of it
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
         from jax.experimental import multihost_utils
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
