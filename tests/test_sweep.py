@@ -55,9 +55,7 @@ def test_cli_help_and_spec_errors(tmp_path, capsys):
     grid = tmp_path / "g.toml"
     grid.write_text('preset = "smoke"\nseeds = 2\n[grid]\nseed = [0, 1]\n[fixed]\n'
                     'env.image_width = 16\n')
-    from cli.commands.sweep import spec_from_args
-    args = build_parser().parse_args(["sweep", "--out", str(tmp_path / "o"), "--grid", str(grid)])
-    spec = spec_from_args(args)
+    spec = sweep.load_spec(grid)          # what `--grid FILE` reads
     assert spec.grid == (("seed", (0, 1)),) and spec.fixed == (("env.image_width", 16),)
     cases = [(["--grid", str(grid), "--seeds", "2"], "drop --seeds"),
              (["--sweep", "actor_lr"], "NAME=V1,V2"),
