@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     p.add_argument("--chunks", type=int, default=5)
     p.add_argument("--chunk-steps", type=int, default=100)
     p.add_argument("--machine", default=platform.processor() or platform.machine(),
-                   help="the machine, by its hardware (e.g. '2-core AMD EPYC (Zen 5)')")
+                   help="the machine, by its hardware (e.g. '2-core AMD EPYC (Zen 4)')")
     p.add_argument("--out", default=None, help="JSON file for the results")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="gtrl-mp-bench-") as tmp:
