@@ -291,7 +291,8 @@ def test_one_line_errors_for_export_and_unknown_flags(tmp_path, capsys, smoke_ru
         cli.main(["export", "--run", str(smoke_run_dir["dir"]), "--out", "p.npz", "--no-such-flag"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "usage: gtrl export" in err and "unrecognized arguments: --no-such-flag" in err
+    assert "gtrl export: error: unrecognized arguments: --no-such-flag" in err
+    assert "usage:" not in err and len(err.strip().splitlines()) == 1
 
 
 def test_divergence_message_blames_the_init_file_when_there_is_one():

@@ -89,10 +89,13 @@ def _require_space(directory: pathlib.Path, nbytes: int) -> None:
 
 
 class _quiet_worker_errors:
-    """Capture what orbax's worker threads print to stderr (tracebacks, absl ERROR lines) while
-    a save runs: the failure is reported once, by `_save_error`. absl's records go to a handler
-    of their own: the root logger's handler (logging.basicConfig, set up by a dependency) holds
+    """Capture what orbax's worker threads print to stderr (tracebacks, absl ERROR lines, and
+    asyncio's "exception was never retrieved" for each failed write) while a save runs: the
+    failure is reported once, by `_save_error`. Those loggers' records go to a handler of
+    their own: the root logger's handler (logging.basicConfig, set up by a dependency) holds
     the real stderr, which redirecting sys.stderr does not reach."""
+
+    LOGGERS = ("absl", "asyncio")
 
     def __enter__(self):
         import contextlib
@@ -101,19 +104,22 @@ class _quiet_worker_errors:
         self._buffer = io.StringIO()
         self._redirect = contextlib.redirect_stderr(self._buffer)
         self._redirect.__enter__()
-        self._logger = logging.getLogger("absl")
         self._handler = logging.StreamHandler(self._buffer)
-        self._propagate = self._logger.propagate
-        self._logger.addHandler(self._handler)
-        self._logger.propagate = False
+        self._loggers = [logging.getLogger(name) for name in self.LOGGERS]
+        self._propagate = [logger.propagate for logger in self._loggers]
+        for logger in self._loggers:
+            logger.addHandler(self._handler)
+            logger.propagate = False
         return self._buffer
 
     def __exit__(self, *exc):
         if exc[0] is None:
-            self._logger.removeHandler(self._handler)
-            self._logger.propagate = self._propagate
+            for logger, propagate in zip(self._loggers, self._propagate):
+                logger.removeHandler(self._handler)
+                logger.propagate = propagate
         # else: after a failed save orbax's threads may still log it (when the manager closes,
-        # at exit), with tracebacks: absl stays captured, the failure is reported once already
+        # at exit, when its futures are collected), with tracebacks: the loggers stay
+        # captured, the failure is reported once already
         self._redirect.__exit__(*exc)
 
 

@@ -95,8 +95,10 @@ def resolve(args):
     if swept:
         raise GTRLError(f"--{swept[0].replace('_', '-')} and --sweep {swept[0]}=... both set "
                         f"{swept[0]}: keep one (the sweep gives each agent its value)")
-    if out.is_dir() and not getattr(args, "print_config", False):
-        run_lib.RunLock.check(out)      # a folder in use: refused before anything is said
+    if out.is_dir() and not getattr(args, "print_config", False) and not _multi(args):
+        # a folder in use: refused before anything is said (a multi-process job's processes
+        # each take their own lock once jax.distributed knows their index: train.run.RunLock)
+        run_lib.RunLock.check(out)
     config_file = getattr(args, "config", None)
     if config_file is not None and (args.resume or args.preset is not None):
         raise GTRLError("--config gives a new run's starting configuration: not with "
@@ -141,11 +143,16 @@ def resolve(args):
     return cfg, False
 
 
+def _multi(args) -> bool:
+    """Whether this is one process of a multi-process job (jax.distributed)."""
+    return bool(getattr(args, "distributed", False)) or any(
+        getattr(args, k, None) is not None for k in ("coordinator", "num_processes", "process_id"))
+
+
 def run(args) -> int:
     from train import distributed
 
-    multi = args.distributed or any(getattr(args, k) is not None for k in
-                                    ("coordinator", "num_processes", "process_id"))
+    multi = _multi(args)
     if multi and not args.print_config and not os.environ.get(distributed.CHILD_ENV):
         return distributed.supervise(args.argv)     # the training runs in a child
     cfg, resume = resolve(args)
