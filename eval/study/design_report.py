@@ -9,7 +9,8 @@ import math
 from eval.study.core import LABELS, LAYOUT_LABELS
 
 
-def _f(x, digits: int = 3) -> str:
+def fmt(x, digits: int = 3) -> str:
+    """A report cell: '–' for no value, floats to `digits` places."""
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "–"
     if isinstance(x, float):
@@ -73,8 +74,8 @@ def layout_blocks(methods: dict) -> list:
             s = r["summary"]
             alpha = [a for a in r["final_alpha"] if a is not None and math.isfinite(a)]
             rows.append([layout, LABELS[name], r["seeds"], f"{r['updates_per_agent']:,}",
-                         _f(s["auc_success"]), _f(s["final_success"]),
-                         _f(min(alpha)) + "–" + _f(max(alpha)) if alpha else "–",
+                         fmt(s["auc_success"]), fmt(s["final_success"]),
+                         fmt(min(alpha)) + "–" + fmt(max(alpha)) if alpha else "–",
                          "yes" if r["alpha_settled"] else "no"])
     out.append(("table", ["layout", "method", "seeds", "updates per agent", "AUC success",
                           "final success", "final alpha (seeds)", "alpha settled"], rows))

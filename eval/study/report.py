@@ -12,14 +12,7 @@ import math
 import pathlib
 
 from eval.study.core import LABELS
-
-
-def _f(x, digits: int = 3) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "–"
-    if isinstance(x, float):
-        return f"{x:.{digits}f}"
-    return str(x)
+from eval.study.design_report import fmt as _f
 
 
 def _p_text(c: dict) -> str:
