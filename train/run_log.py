@@ -108,14 +108,30 @@ def write_sweep_table(cfg, path) -> None:
     """sweep.csv: agent, combination and every swept value per agent (atomically)."""
     settings = cfg.sweep_settings
     names = list(settings[0])
-    tmp = pathlib.Path(str(path) + ".tmp")
-    with tmp.open("w", newline="") as f:
+
+    def fill(f):
         w = csv.writer(f)
         w.writerow(["agent", "combination", *names])
         for agent in range(cfg.seeds):
             combo = agent % len(settings)
             w.writerow([agent, combo, *(settings[combo][n] for n in names)])
-    tmp.replace(path)
+
+    write_csv_atomic(path, fill)
+
+
+def write_csv_atomic(path, fill) -> None:
+    """Call `fill(text_file)` to write the CSV at `path` (gtrl_common.atomic.write_atomic)."""
+    import io
+
+    from gtrl_common.atomic import write_atomic
+
+    def write(f):
+        text = io.TextIOWrapper(f, encoding="utf-8", newline="")
+        fill(text)
+        text.flush()
+        text.detach()           # write_atomic still fsyncs and closes the binary file
+
+    write_atomic(path, write)
 
 
 def by_group(rows: list[dict], groups) -> list[dict]:
@@ -176,12 +192,13 @@ def recover_missing(run_dir, start_chunk: int) -> list[str]:
                     {**r, "chunk": int(r["chunk"]), "env_steps": int(r["env_steps"]),
                      "episodes": int(r["episodes"])})
         rows = [summary_row(by_chunk[c], math.nan, math.nan, math.nan) for c in sorted(by_chunk)]
-        tmp = main.with_name(main.name + ".tmp")
-        with tmp.open("w", newline="") as f:
+
+        def fill(f):
             w = csv.DictWriter(f, COLUMNS)
             w.writeheader()
             w.writerows(rows)
-        tmp.replace(main)
+
+        write_csv_atomic(main, fill)
         notes.append(f"{main} was missing: rebuilt its rows of {lost} from {per_seed.name} "
                      f"(steps_per_s, updates_per_s and wall_s of those rows are empty)")
     elif not main.exists():
