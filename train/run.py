@@ -131,10 +131,9 @@ class RunLock:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            owner = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+            error = _in_use(self.path, fd)
             os.close(fd)
-            raise GTRLError(f"run folder {self.path.parent} is in use by {owner}; wait for that "
-                            f"run to end (or stop it) before starting or resuming this one") from None
+            raise error from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"process {os.getpid()} on {socket.gethostname()} since "
                       f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode(), 0)
@@ -159,11 +158,16 @@ class RunLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             fcntl.flock(fd, fcntl.LOCK_UN)
         except OSError:
-            owner = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-            raise GTRLError(f"run folder {path.parent} is in use by {owner}; wait for that "
-                            f"run to end (or stop it) before starting or resuming this one") from None
+            raise _in_use(path, fd) from None
         finally:
             os.close(fd)
+
+
+def _in_use(path, fd) -> GTRLError:
+    """The refusal for a run folder whose lock file `path` (open as `fd`) another process holds."""
+    owner = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+    return GTRLError(f"run folder {path.parent} is in use by {owner}; wait for that run to end "
+                     f"(or stop it) before starting or resuming this one")
 
 
 class StopRequest:
