@@ -124,6 +124,12 @@ def model_complexity(cfg: ModelConfig, image_shape: tuple[int, int, int], seed: 
         "critic": (measure(lambda p, z, a: nets.critic(p, None, a, latent=z), params, latent, action)
                    if shared else measure(lambda p, o, a: nets.critic(p, o, a), params, obs, action)),
     }
+    if cfg.encoder != "convnet":
+        # The encoder computes its last block for the readout token alone (the other tokens
+        # never reach the latent); the attention maps need every token through every block,
+        # as the paper's model is written and counted.
+        compute["encoder_all_tokens"] = measure(
+            lambda p, o: nets.encode(p, o, return_attention=True)[0], params, obs)
     return {
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
         "image_shape": list(nets.image_shape),
@@ -164,6 +170,8 @@ def format_report(report: dict) -> str:
     rows = [("encoder (obs -> latent)", p["encoder"], c["encoder"]),
             ("actor (obs -> mean, log_std)", p["actor"], c["actor"]),
             ("  of which actor head", p["actor_head"], None),
+            *([("encoder, all tokens (attention)", p["encoder"],
+                c["encoder_all_tokens"])] if "encoder_all_tokens" in c else []),
             ("critic" + (" heads (latent, a -> q1, q2)" if cfg["critic_layout"] == "shared"
                          else " (obs, a -> q1, q2)"), p["critic"], c["critic"])]
     for name, n, cost in rows:

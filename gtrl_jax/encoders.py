@@ -98,9 +98,19 @@ class Conv(nn.Module):
         fan_in = c_in * k * k
         kernel = self.param("kernel", _torch_uniform, (k, k, c_in, self.features), fan_in)
         bias = self.param("bias", _torch_uniform, (self.features,), fan_in)
-        y = jax.lax.conv_general_dilated(x, kernel, (self.stride, self.stride), "VALID",
-                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        return y + bias
+        return conv_valid(x, kernel, self.stride) + bias
+
+
+def conv_valid(x, kernel, stride: int):
+    """'VALID' NHWC x HWIO convolution as k*k strided slices and one matrix product (im2col):
+    the same sums as lax.conv_general_dilated, ~2x faster forward and backward on XLA:CPU for
+    the small channel counts here (its weight gradient is a plain matmul, not a dilated
+    convolution)."""
+    k, c_in, c_out = kernel.shape[0], x.shape[-1], kernel.shape[-1]
+    oh, ow = (x.shape[1] - k) // stride + 1, (x.shape[2] - k) // stride + 1
+    cols = [x[:, i:i + stride * (oh - 1) + 1:stride, j:j + stride * (ow - 1) + 1:stride]
+            for i in range(k) for j in range(k)]          # (B, oh, ow, C) each, HWI order
+    return jnp.concatenate(cols, axis=-1) @ kernel.reshape(k * k * c_in, c_out)
 
 
 def check_observation(obs, cfg: ModelConfig, image_shape: tuple[int, int, int]):
@@ -160,13 +170,19 @@ class Block(nn.Module):
     perturbation: AttentionPerturbation | None = None
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, readout_only: bool = False):
         cfg = self.cfg
         dt = compute_dtype(cfg)      # bfloat16: the products and the MLP activation; the
         b, t, _ = x.shape            # residual stream, LayerNorms and softmax stay float32
         inner = cfg.heads * cfg.head_dim
         qkv = Linear(3 * inner, use_bias=False, name="qkv", dtype=dt)(_layer_norm(cfg, "ln1")(x))
         q, k, v = (a.reshape(b, t, cfg.heads, cfg.head_dim) for a in jnp.split(qkv, 3, axis=-1))
+        if readout_only:
+            # Only token 0 (GoT's goal token, ViT's class token) reaches the latent after the
+            # last block, and each attention row and each token's MLP depends on its own
+            # query alone: the other rows are exactly dropped (half the encoder's work at
+            # 2 blocks), keys and values still come from every token.
+            q, x, t = q[:, :1], x[:, :1], 1
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(cfg.head_dim)
         attention = jax.nn.softmax(_as(logits, jnp.float32, dt), axis=-1)
         if self.perturbation is not None:       # Python-level: None adds no op to the program
@@ -179,12 +195,15 @@ class Block(nn.Module):
         return x, attention
 
 
-def _run_blocks(cfg: ModelConfig, x, perturbation: AttentionPerturbation | None = None):
-    """All blocks in order; `perturbation` goes to the blocks it selects, None to the others."""
+def _run_blocks(cfg: ModelConfig, x, perturbation: AttentionPerturbation | None = None,
+                readout_only: bool = False):
+    """All blocks in order; `perturbation` goes to the blocks it selects, None to the others.
+    `readout_only`: the last block computes token 0 alone (its returned tokens (B, 1, D) and
+    attention (B, heads, 1, T)); for a latent read from token 0 only."""
     attention = []
     for i in range(cfg.blocks):
         rule = perturbation if perturbation is not None and perturbation.applies_to(i) else None
-        x, a = Block(cfg, rule, name=f"block_{i}")(x)
+        x, a = Block(cfg, rule, name=f"block_{i}")(x, readout_only and i == cfg.blocks - 1)
         attention.append(a)
     return x, tuple(attention)
 
@@ -209,7 +228,7 @@ class GoT(nn.Module):
                       jnp.float32, dt)
         pos = self.param("pos_embed", nn.initializers.normal(1.0), (cfg.tokens("got"), cfg.dim))
         x = jnp.concatenate([goal_token, patches], axis=1) + pos
-        x, attention = _run_blocks(cfg, x, self.perturbation)
+        x, attention = _run_blocks(cfg, x, self.perturbation, readout_only=not return_attention)
         latent = _layer_norm(cfg, "ln_out")(x[:, 0])
         return (latent, attention) if return_attention else latent
 
@@ -239,7 +258,8 @@ class ViT(nn.Module):
         if cfg.vit_posemb == "learned":
             x = x + self.param("pos_embed", nn.initializers.normal(1.0),
                                (cfg.tokens("vit"), cfg.dim))
-        x, attention = _run_blocks(cfg, x, self.perturbation)
+        x, attention = _run_blocks(cfg, x, self.perturbation,
+                                   readout_only=cfg.vit_pool == "cls" and not return_attention)
         readout = x[:, 0] if cfg.vit_pool == "cls" else x.mean(axis=1)
         features = _layer_norm(cfg, "ln_out")(readout)
         latent = jnp.concatenate([features, Linear(cfg.goal_embed_dim, name="goal_embed")(goal)],

@@ -158,8 +158,15 @@ def test_default_got_macs_by_hand():
     obs = {"image": jnp.zeros((1, 120, 160, 12), jnp.uint8), "goal": jnp.zeros((1, 2))}
     t, d, inner, mlp, heads, hd = 65, 32, 256, 2048, 4, 64
     block = t * d * 3 * inner + 2 * heads * t * t * hd + t * inner * d + 2 * t * d * mlp
-    encoder = 64 * 3600 * d + 2 * d + 2 * block
-    assert complexity.count_macs(nets.encode, params, obs) == encoder == 32_998_464
+    embed = 64 * 3600 * d + 2 * d
+    all_tokens = embed + 2 * block
+    assert complexity.count_macs(lambda p, o: nets.encode(p, o, return_attention=True)[0],
+                                 params, obs) == all_tokens == 32_998_464
+    # the last block for the goal token alone: q, k, v of every token (q kept for token 0
+    # after the projection), its one attention row, its output projection and MLP
+    readout = t * d * 3 * inner + 2 * heads * t * hd + inner * d + 2 * d * mlp
+    encoder = embed + block + readout
+    assert complexity.count_macs(nets.encode, params, obs) == encoder == 21_955_648
     head = d * 128 + 128 * 128 + 2 * 128 * 2
     assert complexity.count_macs(nets.policy, params, obs) == encoder + head
     # the ablation's compile-free numbers: the same MACs, the hand-counted 470,884 parameters

@@ -194,7 +194,9 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
                        f"the 10 % rule."))
     if "complexity" in results:
         r = results["complexity"]
-        rows = [[LABELS[k], _f(v["macs_actor"] / 1e6, 2), _f(v["xla_flops_actor"] / 1e6, 2),
+        rows = [[LABELS[k], _f(v["macs_actor"] / 1e6, 2) + (
+                    f" ({v['macs_actor_all_tokens'] / 1e6:.2f} all tokens)"
+                    if "macs_actor_all_tokens" in v else ""), _f(v["xla_flops_actor"] / 1e6, 2),
                  _f(v["params_actor"] / 1e6, 3), _f(v["inference_ms_jax"], 3),
                  _f(v["inference_ms_numpy"], 3), _f(v["train_hours_per_100k_steps"], 3)]
                 for k, v in r["models"].items()]

@@ -121,7 +121,7 @@ CPU_RELAXED = (
     "2048): the structure (8x8 grid, 2 blocks, 4 heads, goal token at position 0) is kept",
     "ConvNet 2 convs (8, 32), kernel 5, stride 3 (code: 16/64/256, k5 s2), sized to the "
     "transformers' parameter count; the separate critic uses the same ConvNet",
-    "32,768 SAC updates (= env steps) per agent at batch 32, not 100 k",
+    "30,720 SAC updates (= env steps) per agent at batch 32, not 100 k",
     "shared layout with 2 encoder passes per update (TrainConfig.two_encoder_passes: the "
     "next action from the target encoder's latent of s', the actor loss on the critic's "
     "latent of s): 1.9x fewer CPU seconds per update than 4 passes",
@@ -130,12 +130,13 @@ CPU_RELAXED = (
     "ConvNet-SAC and GTRL 2 seeds per layout (GoT-SAC and ViT-SAC 5)",
     "evaluation 10 seeds x 20 episodes (paper: 20 x 50); generalisation in the office and "
     "2 procedural worlds",
-    "ablation: GTRL with 4/8 heads x 2/4 blocks, 1 seed x 8,192 updates each (paper: "
-    "3 x 3 combinations, full runs)",
-    "the 150-minute budget: with both critic layouts the study is about 7 h on 2 cores "
-    "(projected from measured chunk costs: 28 ms CPU per agent update in the shared layout, "
-    "70 ms in the separate one); run it in pieces with --budget-minutes (it resumes), or "
-    "--set layouts=shared for about 150 min",
+    "ablation: GTRL with 4/8 heads x 2/4 blocks, 1 seed x 4,096 updates each (paper: "
+    "3 x 3 combinations, full runs): early learning only",
+    "the 150-minute budget: the study is about 5 h on 2 cores (an agent's SAC update takes "
+    "about 18 ms of the 2 cores in the shared layout and 31 ms in the separate one, measured "
+    "by bench/profile_train.py, 5 seeds vmapped; the 8x8 grid's 65 x 65 attention with "
+    "4-wide heads is most of it); it runs in pieces with --budget-minutes (it resumes), "
+    "GoT-SAC and ViT-SAC under both layouts first",
 )
 
 SCALES = {
@@ -163,7 +164,7 @@ SCALES = {
         ablation_blocks=(1, 2, 4), ablation_steps=6_144, general_seeds=10,
         general_episodes=20, loop_repetitions=10),
     "cpu": StudyScale(
-        name="cpu", preset="paper", seeds=5, total_steps=32_768, parallel_methods=2,
+        name="cpu", preset="paper", seeds=5, total_steps=30_720, parallel_methods=2,
         env=dict(image_width=64, image_height=48, channels=1, max_steps=150, lambda_goal=10.0,
                  goal_min_distance=1.0, goal_max_distance=8.0),
         train=dict(num_envs=8, updates_per_step=8, chunk_steps=1_024, checkpoint_every=2,
@@ -173,7 +174,7 @@ SCALES = {
         layouts=("shared", "separate"), method_seeds={"convnet_sac": 2, "gtrl": 2},
         demo_episodes=200, pretrain_epochs=40, eval_seeds=10, eval_episodes=20,
         perturb_seeds=10, perturb_episodes=20, ablation_heads=(4, 8),
-        ablation_blocks=(2, 4), ablation_steps=8_192, general_worlds=("office", "procedural:1",
+        ablation_blocks=(2, 4), ablation_steps=4_096, general_worlds=("office", "procedural:1",
                                                                       "procedural:2"),
         general_seeds=5, general_episodes=20, loop_repetitions=10,
         relaxed=CPU_RELAXED),

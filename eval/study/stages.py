@@ -515,6 +515,10 @@ def complexity(study: Study) -> dict:
         train_h = rows[-1]["wall_s"] / rows[-1]["env_steps"] * 1e5 / 3600
         out["models"][name] = {
             "params_actor": report["params"]["actor"], "macs_actor": report["per_sample"]["actor"]["macs"],
+            # every token through every block, as the paper's model is written and counted
+            "macs_actor_all_tokens": report["per_sample"]["actor"]["macs"]
+            - report["per_sample"]["encoder"]["macs"]
+            + report["per_sample"]["encoder_all_tokens"]["macs"],
             "xla_flops_actor": report["per_sample"]["actor"]["flops"],
             "inference_ms_jax": jax_ms, "inference_ms_numpy": numpy_ms,
             "train_hours_per_100k_steps": train_h, "train_seeds_together": cfg.seeds}
