@@ -180,8 +180,9 @@ def _check_against_reference(kind, ref_fn, cfg, enc, params, seed):
     for got_a, want_a in zip(attention, want_attention, strict=True):
         assert rel_err(got_a, want_a) < 1e-5
         np.testing.assert_allclose(np.sum(got_a, axis=-1), 1.0, atol=1e-5)
-    # The default output is the same latent.
-    np.testing.assert_array_equal(apply(enc, params, obs), latent)
+    # The default output is the same latent (its last block on token 0 alone: the same
+    # sums, in another order).
+    assert rel_err(apply(enc, params, obs), latent) < 1e-6
 
 
 def test_got_matches_numpy_reference(got):
@@ -245,3 +246,33 @@ def test_init_is_seeded_and_reference_style(got):
     fan_in_bound = 1 / np.sqrt(16 * 9)
     for x in (conv["kernel"], conv["bias"]):
         assert 0.9 * fan_in_bound < np.abs(x).max() <= fan_in_bound
+
+
+# --- the readout-only last block and the im2col convolution ------------------------------------
+
+@pytest.mark.parametrize("kind,blocks", [("got", 1), ("got", 2), ("vit", 2), ("got", 3)])
+def test_readout_only_last_block_gives_the_all_token_latent(kind, blocks):
+    """The latent (last block on token 0 alone) equals the one of every token through every
+    block (the path of the attention maps)."""
+    cfg, enc, params = build(kind, blocks=blocks)
+    obs = random_obs(cfg, 5, 3)
+    latent = apply(enc, params, obs)
+    full, attention = apply(enc, params, obs, return_attention=True)
+    assert latent.shape == full.shape
+    assert rel_err(latent, full) < 1e-6
+    assert all(a.shape[-2:] == (cfg.model.tokens(kind),) * 2 for a in attention)
+
+
+def test_conv_valid_matches_lax_convolution_and_its_gradients():
+    from gtrl_jax.encoders import conv_valid
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(2, 17, 23, 3)).astype(np.float32))
+    for k, stride in ((3, 1), (5, 3), (4, 4), (2, 2)):
+        w = jnp.asarray(rng.normal(size=(k, k, 3, 6)).astype(np.float32))
+        lax = lambda x, w: jax.lax.conv_general_dilated(
+            x, w, (stride, stride), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        np.testing.assert_allclose(conv_valid(x, w, stride), lax(x, w), rtol=1e-5, atol=1e-5)
+        g = jax.grad(lambda x, w: (conv_valid(x, w, stride) ** 2).sum(), (0, 1))(x, w)
+        g_ref = jax.grad(lambda x, w: (lax(x, w) ** 2).sum(), (0, 1))(x, w)
+        for a, b in zip(g, g_ref):
+            assert rel_err(a, b) < 1e-5
