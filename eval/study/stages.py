@@ -45,18 +45,18 @@ def _summary_row(results: list[dict]) -> dict:
 
 def _in_threads(fn, items: list, workers: int) -> list:
     """[fn(item) for item in items], `workers` at a time in threads of this process: each run
-    is its own compiled program, so one's compile and steps overlap another's. The compiled
-    programs are let go after every `workers` runs (in the main thread Study.trained does it
-    after each run)."""
+    is its own compiled program, so one's compile and steps overlap another's, and a worker
+    takes the next item as soon as its run ends (runs of unequal length never leave a core
+    idle). The compiled programs are let go when all have ended (in the main thread
+    Study.trained does it after each run; here another thread may still be using them)."""
     if workers <= 1:
         return [fn(item) for item in items]
     from concurrent.futures import ThreadPoolExecutor
-    out = []
-    with ThreadPoolExecutor(workers) as pool:
-        for k in range(0, len(items), workers):
-            out += pool.map(fn, items[k:k + workers])
-            release_compiled()
-    return out
+    try:
+        with ThreadPoolExecutor(workers) as pool:
+            return list(pool.map(fn, items))
+    finally:
+        release_compiled()
 
 
 def _workers(study: Study, runs: int) -> int:
