@@ -128,7 +128,7 @@ def _transformer(g, image, goal, m, kind, goal_row, gelu, shape):
     x = g.linear(g.op("Div", p, g.const(255.0)), "encoder/patch_embed")
     pool = "goal" if kind == "got" else m["vit_pool"]
     if kind == "vit" and m["vit_posemb"] == "sincos":
-        from gtrl_jax.runtime.weight_folding import sincos_posemb
+        from gtrl_jax.encoders import sincos_posemb
         x = g.op("Add", x, g.const(sincos_posemb(rows, cols, m["dim"]), "sincos_posemb"))
     if kind == "got":
         x = g.op("Concat", g.linear(g.reshape(goal, [1, 2]), "encoder/goal_token"), x, axis=0)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from eval import attention as att
+from gtrl_jax import encoders
 
 __all__ = ["mirrored_goal", "swapped_goal", "readout_recorder", "episode_metrics",
            "agent_metrics", "goal_figure", "attentive"]
@@ -30,7 +31,7 @@ __all__ = ["mirrored_goal", "swapped_goal", "readout_recorder", "episode_metrics
 
 def attentive(cfg) -> bool:
     """Whether the encoder has a readout token (GoT, class-token ViT)."""
-    return cfg.encoder == "got" or (cfg.encoder == "vit" and cfg.vit_pool == "cls")
+    return encoders.get(cfg.encoder).readout_token(cfg)
 
 
 def mirrored_goal(goal, xp=np):

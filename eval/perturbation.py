@@ -41,7 +41,7 @@ import numpy as np
 from envs.rollout import run_episodes
 from eval import protocol
 from gtrl_common.errors import GTRLError, check
-from gtrl_jax import distributions
+from gtrl_jax import distributions, encoders
 from gtrl_jax.attention_perturbation import AttentionPerturbation
 from gtrl_jax.networks import make_networks
 
@@ -206,8 +206,8 @@ def perturbation_study(env, model_cfg, image_shape, params, world: str, num_seed
     `programs`: a dict the caller keeps to share the compiled rollouts between calls on the
     same architecture (filled here on first use).
     """
-    check(model_cfg.encoder in ("got", "vit"),
-          f"the perturbation study needs a transformer encoder ('got' or 'vit'), got "
+    check(encoders.get(model_cfg.encoder).attention,
+          f"the perturbation study needs an encoder with attention ('got' or 'vit'), got "
           f"{model_cfg.encoder!r}")
     agents = list(params) if isinstance(params, (list, tuple)) else [params]
     check(agents, "perturbation_study needs at least one agent's parameters")

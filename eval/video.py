@@ -19,6 +19,7 @@ import numpy as np
 
 from gtrl_common.errors import GTRLError
 from gtrl_common.atomic import umask_mode
+from gtrl_jax import encoders
 
 
 def record_episodes(env, nets, params, keys, max_steps: int,
@@ -31,8 +32,7 @@ def record_episodes(env, nets, params, keys, max_steps: int,
     from envs.rollout import run_episodes
 
     ch = env.config.channels
-    attentive = nets.config.encoder == "got" or (nets.config.encoder == "vit"
-                                                 and nets.config.vit_pool == "cls")
+    attentive = encoders.get(nets.config.encoder).readout_token(nets.config)
 
     def policy(state, t):
         if not attentive:

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from gtrl_common.errors import GTRLError, check
+from gtrl_jax.encoders import registry
 
 __all__ = ["AttentionPerturbation", "perturb_attention", "MODES", "QUERIES"]
 
@@ -52,6 +53,11 @@ def _row_background(w, above, xp):
     count = xp.sum(xp.logical_not(above), axis=-1, keepdims=True).astype(w.dtype)
     # Summing the kept weights, not row_sum - a: no cancellation when a is close to the sum.
     return xp.sum(kept, axis=-1, keepdims=True) / xp.maximum(count, xp.ones_like(count))
+
+
+def _attentive() -> str:
+    """The registered encoders with attention, for messages: 'got' or 'vit'."""
+    return " or ".join(repr(n) for n in registry.names() if registry.get(n).attention)
 
 
 def perturb_attention(weights, threshold: float = 0.995, mode: str = "scale", factor: float = 0.1,
@@ -122,15 +128,16 @@ class AttentionPerturbation:
 
     def check_model(self, cfg, kind: str) -> None:
         """GTRLError unless this rule fits an encoder of `kind` built from ModelConfig `cfg`."""
-        check(kind in ("got", "vit"),
-              f"attention perturbation needs a transformer encoder ('got' or 'vit'); the "
+        encoder = registry.get(kind)
+        check(encoder.attention,
+              f"attention perturbation needs an encoder with attention ({_attentive()}); the "
               f"{kind!r} encoder has no attention")
         bad = [b for b in self.blocks or () if not 0 <= b < cfg.blocks]
         check(not bad, f"perturbation blocks {bad} out of range: the model has {cfg.blocks} "
                        f"block(s), indices 0..{cfg.blocks - 1}")
-        check(not (self.query == "readout" and kind == "vit" and cfg.vit_pool == "mean"),
-              "perturbation query 'readout' needs a readout token; the mean-pool ViT has none "
-              "(use query='all', encoder 'got' or vit_pool='cls')")
+        check(not (self.query == "readout" and not encoder.readout_token(cfg)),
+              f"perturbation query 'readout' needs a readout token; the {kind!r} encoder with "
+              f"this config has none (use query='all', encoder 'got' or vit_pool='cls')")
 
     def __call__(self, attention, xp: Any = None):
         """Perturbed (..., T, T) attention (query axis -2), with jax.numpy unless told."""

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from gtrl_jax.runtime import policy_file
-from gtrl_jax.encoders import Conv, Linear, check_observation, dummy_observation
+from gtrl_jax.encoders.flax_layers import Conv, Linear, check_observation, dummy_observation
 from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
 from gtrl_jax.networks import jit_once

@@ -20,7 +20,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from gtrl_jax.encoders import dummy_observation
+from gtrl_jax import encoders
+from gtrl_jax.encoders.flax_layers import dummy_observation
 from gtrl_jax.networks import ModelConfig, Networks, make_networks
 
 
@@ -124,7 +125,7 @@ def model_complexity(cfg: ModelConfig, image_shape: tuple[int, int, int], seed: 
         "critic": (measure(lambda p, z, a: nets.critic(p, None, a, latent=z), params, latent, action)
                    if shared else measure(lambda p, o, a: nets.critic(p, o, a), params, obs, action)),
     }
-    if cfg.encoder != "convnet":
+    if encoders.get(cfg.encoder).attention:
         # The encoder computes its last block for the readout token alone (the other tokens
         # never reach the latent); the attention maps need every token through every block,
         # as the paper's model is written and counted.

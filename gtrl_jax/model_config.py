@@ -8,6 +8,9 @@ The image geometry is not a model field: the env owns it (EnvConfig image_height
 image_width, channels, frames) and the networks take the observation's image shape
 (H, W, C·K) when they are built, as Brax's `make_sac_networks(observation_size, ...)`;
 `check_image` says whether a config fits an image shape.
+
+The encoder kinds are gtrl_jax.encoders' registry: its sizes (tokens, latent width) and
+checks live in each encoder's file, and the methods here ask the registry.
 """
 from __future__ import annotations
 
@@ -15,24 +18,20 @@ import dataclasses
 from typing import Literal
 
 from gtrl_common.errors import check
+from gtrl_jax.encoders import convnet, registry
 
-ENCODERS = ("got", "vit", "convnet")
+# The command line's choices for `encoder` and `critic_encoder`: the kinds registered when
+# gtrl_jax.encoders is imported (the built-ins); ModelConfig accepts any registered later too.
+EncoderKind = Literal[registry.names()]
 
 
 def _is_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def conv_output_size(size: int, layers: int, kernel: int, stride: int) -> int:
-    """Spatial size after `layers` VALID (unpadded) convolutions, as PyTorch's Conv2d."""
-    for _ in range(layers):
-        size = (size - kernel) // stride + 1
-    return size
-
-
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    encoder: Literal["got", "vit", "convnet"] = "got"
+    encoder: EncoderKind = "got"
     """Actor-side encoder: got (Goal-guided Transformer), vit (class-token ViT + goal
     concat) or convnet."""
     grid: tuple[int, int] = (8, 8)
@@ -80,7 +79,7 @@ class ModelConfig:
     critic_layout: Literal["shared", "separate"] = "shared"
     """shared: the Q heads read the actor encoder's latent (paper text, DrQ); separate: the
     critic owns an encoder (reference code)."""
-    critic_encoder: Literal["got", "vit", "convnet"] = "convnet"
+    critic_encoder: EncoderKind = "convnet"
     """Encoder kind of the critic in the separate layout (reference code: convnet)."""
     dtype: Literal["float32", "bfloat16"] = "float32"
     """Transformer compute precision: bfloat16 runs the matmuls and the MLP activation in
@@ -88,11 +87,11 @@ class ModelConfig:
     float32); exports and the robot runtime are float32 either way."""
 
     def __post_init__(self):
-        check(self.encoder in ENCODERS, f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
+        for name in ("encoder", "critic_encoder"):
+            check(registry.find(getattr(self, name)) is not None,
+                  f"{name} must be one of {registry.names()}, got {getattr(self, name)!r}")
         check(self.critic_layout in ("shared", "separate"),
               f"critic_layout must be 'shared' or 'separate', got {self.critic_layout!r}")
-        check(self.critic_encoder in ENCODERS,
-              f"critic_encoder must be one of {ENCODERS}, got {self.critic_encoder!r}")
         check(self.vit_pool in ("cls", "mean"),
               f"vit_pool must be 'cls' or 'mean', got {self.vit_pool!r}")
         check(self.dtype in ("float32", "bfloat16"),
@@ -122,24 +121,7 @@ class ModelConfig:
     def check_encoder(self, kind: str, image_shape: tuple[int, int, int] | None = None) -> None:
         """Raise GTRLError unless this config can build an encoder of `kind` (for images of
         `image_shape` = (H, W, C·K) when given)."""
-        check(kind in ENCODERS, f"unknown encoder {kind!r}; choose one of {ENCODERS}")
-        if kind == "vit" and self.vit_posemb == "sincos":
-            check(self.dim % 4 == 0 and self.dim >= 8,
-                  f"sin-cos position embedding needs dim divisible by 4 and >= 8, got {self.dim}")
-        if image_shape is None:
-            return
-        h, w, _ = image_shape
-        if kind in ("got", "vit"):
-            rows, cols = self.grid
-            check(h % rows == 0 and w % cols == 0,
-                  f"image {h}x{w} (HxW) is not divisible by the patch grid {rows}x{cols} "
-                  f"(rows x cols): pick grid rows dividing {h} and cols dividing {w}")
-        if kind == "convnet":
-            fh, fw = self.conv_feature_size(image_shape)
-            check(fh >= 1 and fw >= 1,
-                  f"ConvNet: {len(self.conv_channels)} convs of kernel {self.conv_kernel}, stride "
-                  f"{self.conv_stride} shrink a {h}x{w} image to nothing; use a larger image, "
-                  f"fewer conv_channels or a smaller conv_kernel")
+        registry.get(kind).check(self, image_shape)
 
     def check_image(self, image_shape: tuple[int, int, int]) -> None:
         """Raise GTRLError unless every encoder of this config fits images of (H, W, C·K)."""
@@ -170,20 +152,15 @@ class ModelConfig:
 
     def conv_feature_size(self, image_shape) -> tuple[int, int]:
         """(h, w) of the last ConvNet feature map before global average pooling."""
-        n = len(self.conv_channels)
-        return (conv_output_size(image_shape[0], n, self.conv_kernel, self.conv_stride),
-                conv_output_size(image_shape[1], n, self.conv_kernel, self.conv_stride))
+        return convnet.feature_size(self, image_shape)
 
     def tokens(self, kind: str) -> int:
-        """Sequence length T of a transformer encoder: goal/class token + patches."""
-        if kind == "vit" and self.vit_pool == "mean":
-            return self.num_patches
-        return 1 + self.num_patches
+        """Sequence length T of the attention maps of an encoder with attention (GoT: goal
+        token + patches; ViT: class token + patches, or the patches alone when mean-pooled)."""
+        encoder = registry.get(kind)
+        check(encoder.attention, f"the {kind!r} encoder has no attention, hence no tokens")
+        return encoder.tokens(self)
 
     def latent_dim(self, kind: str) -> int:
         """Width of an encoder's output latent (ViT/ConvNet include the goal embedding)."""
-        if kind == "got":
-            return self.dim
-        if kind == "vit":
-            return self.dim + self.goal_embed_dim
-        return self.conv_channels[-1] + self.goal_embed_dim
+        return registry.get(kind).latent_dim(self)

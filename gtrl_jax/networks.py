@@ -48,7 +48,7 @@ import jax.numpy as jnp
 
 from gtrl_jax import distributions
 from gtrl_jax.attention_perturbation import AttentionPerturbation
-from gtrl_jax.encoders import Linear, dummy_observation, make_encoder
+from gtrl_jax.encoders.flax_layers import Linear, dummy_observation, make_encoder
 from gtrl_common.errors import GTRLError
 from gtrl_jax.model_config import ModelConfig
 

@@ -105,7 +105,7 @@ def test_runtime_folds_hold_for_perturbed_weights(variant, tmp_path):
         path = tmp_path / f"g{gain}.npz"
         export_policy(noisy, cfg.model, path, cfg.camera, source="test")
         policy = inference.load(path)
-        assert [b["softmax_shift"] for b in policy.blocks] == [shift] * cfg.blocks
+        assert [b["softmax_shift"] for b in policy.encoder.blocks] == [shift] * cfg.blocks
         twin = JaxPolicy(noisy, cfg.model, cfg.image_shape, **ACTION)
         meta, plain = reference_forward.read(path)
         rng = np.random.default_rng(0)

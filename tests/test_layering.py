@@ -3,7 +3,9 @@ needs numpy and the standard library only. Every import counts, also those insid
 
     gtrl_common  <-  envs  <-  train  <-  eval  <-  cli
     gtrl_common  <-  gtrl_jax  <-  train
-    gtrl_jax.runtime: numpy and the standard library only
+    gtrl_jax.runtime: numpy and the standard library only, and the encoder files it finds
+        through the registry (gtrl_jax/encoders), whose module-level imports are numpy and the
+        standard library only (flax inside the functions that build the Flax side)
 """
 import ast
 import pathlib
@@ -22,9 +24,17 @@ ALLOWED = {
     "eval": {"gtrl_common", "envs", "gtrl_jax", "train"},
     "cli": {"gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli"},
 }
-# What a robot copies: numpy + the standard library, and each other.
-RUNTIME = {".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
-           for p in (ROOT / "gtrl_jax" / "runtime").glob("*.py")}
+
+
+def _package_modules(*parts) -> set[str]:
+    return {".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+            for p in ROOT.joinpath(*parts).glob("*.py")}
+
+
+# What a robot copies: the runtime, and the encoder files (all of gtrl_jax/encoders but its
+# Flax layers) with numpy + the standard library.
+RUNTIME = _package_modules("gtrl_jax", "runtime")
+ENCODER_FILES = _package_modules("gtrl_jax", "encoders") - {"gtrl_jax.encoders.flax_layers"}
 
 
 def _modules():
@@ -34,12 +44,24 @@ def _modules():
             yield name.removesuffix(".__init__"), path
 
 
-def _imports(path, ours=None):
-    """Absolute module names imported anywhere in the file (relative imports are not used).
+def _module_level(tree):
+    """The nodes that run when the module is imported: all but function bodies."""
+    stack = [tree]
+    while stack:
+        node = stack.pop()
+        yield node
+        stack.extend(n for n in ast.iter_child_nodes(node)
+                     if not isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+
+
+def _imports(path, ours=None, module_level: bool = False):
+    """Absolute module names imported anywhere in the file (relative imports are not used), or
+    at import time only (`module_level`: not inside functions).
     `from pkg import sub` of a module `pkg.sub` in `ours` counts as importing pkg.sub alone
     (the name used is the module's); `from pkg import name` of anything else counts as pkg."""
     out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    for node in (_module_level(tree) if module_level else ast.walk(tree)):
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -67,16 +89,45 @@ def test_imports_follow_the_pipeline(module):
     assert not bad, f"{module} ({layer}) imports up the pipeline: {bad}"
 
 
+# numpy, the standard library, and the runtime's and the encoder files' own modules
+_ROBOT = set(sys.stdlib_module_names) | {"numpy", "gtrl_jax"} | RUNTIME | ENCODER_FILES
+
+
+def _foreign(imports) -> list[str]:
+    return sorted(m for m in imports               # (`from X import name` lists X.name)
+                  if m not in _ROBOT and m.rsplit(".", 1)[0] not in _ROBOT
+                  and m.split(".")[0] not in _ROBOT - {"gtrl_jax"})
+
+
 def test_robot_runtime_is_numpy_and_stdlib_only():
-    # numpy, the standard library, and the runtime's own files (as `gtrl_jax.X` in the package,
-    # as `X` when a robot copies the files side by side)
-    allowed = set(sys.stdlib_module_names) | {"numpy", "gtrl_jax", "gtrl_jax.runtime"} | RUNTIME \
-        | {m.rsplit(".", 1)[1] for m in RUNTIME}
     for module in sorted(RUNTIME & OURS):
-        foreign = sorted(m for m in GRAPH[module]       # (`from X import name` lists X.name)
-                         if m not in allowed and m.rsplit(".", 1)[0] not in allowed
-                         and m.split(".")[0] not in allowed - {"gtrl_jax"})
+        foreign = _foreign(GRAPH[module])
         assert not foreign, f"{module} imports {foreign}: the robot runtime must stay numpy-only"
+
+
+def test_encoder_files_import_numpy_and_stdlib_only_when_imported():
+    """The robot runtime imports them: flax, jax and gtrl_common only inside functions."""
+    paths = dict(_modules())
+    for module in sorted(ENCODER_FILES):
+        foreign = _foreign(_imports(paths[module], OURS, module_level=True))
+        assert not foreign, (f"{module} imports {foreign} at module level: the robot runtime "
+                             f"imports it, so flax/jax/gtrl_common only inside functions")
+
+
+def test_robot_runtime_runs_with_jax_flax_and_gtrl_common_absent():
+    """The same, run: load the example policy and act, every other package made unimportable."""
+    import subprocess
+    code = ("import sys\n"
+            "for name in ('jax', 'flax', 'optax', 'mujoco', 'gtrl_common'):\n"
+            "    sys.modules[name] = None      # `import name` raises ImportError\n"
+            "import numpy as np\n"
+            "from gtrl_jax.runtime import inference, reference_forward, robot\n"
+            "import gtrl_jax.encoders\n"
+            "p = inference.load('examples/policies/gtrl_lab_demo.npz')\n"
+            "print(p.act(np.zeros((24, 32, 12), np.uint8), np.zeros(2, np.float32)))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                          env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0, proc.stderr
 
 
 def test_no_import_cycles_between_modules():

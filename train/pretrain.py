@@ -29,9 +29,15 @@ from gtrl_common import dataclass_flags
 from gtrl_common.errors import check
 from gtrl_common.errors import GTRLError
 from gtrl_common.folders import check_new_folder
+from gtrl_jax import encoders
 from gtrl_jax.model_config import ModelConfig
 
-KINDS = ("got", "vit", "convnet", "cil")
+CIL = "cil"   # the MultiModal-CIL baseline (gtrl_jax/cil.py): a policy kind that is no encoder
+
+
+def kinds() -> tuple[str, ...]:
+    """The policy kinds pre-training trains: every registered encoder, and the CIL baseline."""
+    return (*encoders.names(), CIL)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,10 +78,10 @@ class PretrainConfig:
 def model_for_demos(demos, kind: str, model_overrides: dict | None = None) -> ModelConfig:
     """The ModelConfig of a `kind` policy with `model_overrides`; it is built for the dataset's
     image shape (`image_shape_of(demos)`), checked here."""
-    if kind not in KINDS:
-        raise GTRLError(f"the policy kind must be one of {list(KINDS)}, got {kind!r}")
+    if kind not in kinds():
+        raise GTRLError(f"the policy kind must be one of {list(kinds())}, got {kind!r}")
     model_overrides = dict(model_overrides or {})
-    encoder = "convnet" if kind == "cil" else kind
+    encoder = "convnet" if kind == CIL else kind
     if model_overrides.pop("encoder", encoder) != encoder:
         raise GTRLError(f"model encoder {model_overrides} conflicts with the policy kind {kind!r}")
     cfg = dataclass_flags.replace(ModelConfig(), **model_overrides, encoder=encoder)
@@ -104,7 +110,7 @@ def env_config_of(demos):
 
 def make_policy(kind: str, model_cfg: ModelConfig, image_shape):
     """(object with init/deterministic_action, names of the trained parameter groups)."""
-    if kind == "cil":
+    if kind == CIL:
         from gtrl_jax.cil import CILPolicy
         return CILPolicy(model_cfg, tuple(image_shape)), ("cil",)
     from gtrl_jax.networks import make_networks
@@ -131,8 +137,8 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     from gtrl_jax.networks import jit_once
     from train import demos as demos_io
 
-    if kind not in KINDS:
-        raise GTRLError(f"the policy kind must be one of {list(KINDS)}, got {kind!r}")
+    if kind not in kinds():
+        raise GTRLError(f"the policy kind must be one of {list(kinds())}, got {kind!r}")
     out = pathlib.Path(out_dir)
     check_new_folder(out, f"output folder {out}")
     env_cfg = env_config_of(demos)
@@ -214,7 +220,7 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
                                   model_cfg)
     out.mkdir(parents=True, exist_ok=True)
     _write_curve(out, rows)
-    if kind == "cil":
+    if kind == CIL:
         from gtrl_jax import cil
         policy_path = out / "cil.npz"
         cil.save(best_params, model_cfg, policy_path, env_cfg)
@@ -270,4 +276,4 @@ def _write_curve(out: pathlib.Path, rows: list[dict]) -> None:
 
 
 __all__ = ["PretrainConfig", "pretrain", "model_for_demos", "env_config_of", "image_shape_of",
-           "make_policy", "KINDS"]
+           "make_policy", "kinds", "CIL"]

@@ -6,7 +6,8 @@ import json
 from envs.env_config import EnvConfig
 from gtrl_common import dataclass_flags
 from gtrl_common.errors import GTRLError
-from gtrl_jax.model_config import ENCODERS, ModelConfig
+from gtrl_jax import encoders
+from gtrl_jax.model_config import ModelConfig
 
 NAME = "info"
 HELP = ("Parameter counts (encoder, actor, critic) and per-sample MACs / XLA FLOPs of the "
@@ -14,7 +15,7 @@ HELP = ("Parameter counts (encoder, actor, critic) and per-sample MACs / XLA FLO
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--model", choices=ENCODERS, default="got",
+    parser.add_argument("--model", choices=encoders.names(), default="got",
                         help="actor-side encoder (sets ModelConfig.encoder)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     env = EnvConfig()

@@ -21,10 +21,10 @@ HELP = "Imitation pre-training (DIL) of got/vit/convnet encoder + actor, or the 
 
 
 def add_arguments(parser) -> None:
-    from train.pretrain import KINDS, PretrainConfig
+    from train.pretrain import PretrainConfig, kinds
 
     parser.add_argument("--demos", required=True, help="dataset folder written by `gtrl collect`")
-    parser.add_argument("--model", default="got", choices=KINDS,
+    parser.add_argument("--model", default="got", choices=kinds(),
                         help="got / vit / convnet (encoder + actor for `gtrl train --init`) or cil")
     parser.add_argument("--out", required=True, help="output folder to create (must be new or empty)")
     parser.add_argument("--eval-seeds", type=int, default=20, help="evaluation seeds (with --eval-episodes)")

@@ -22,16 +22,18 @@ def planned_updates(cfg) -> int:
 
 
 def encoder_counts(model_cfg, image_shape) -> dict:
-    """{"got", "vit", "convnet"}: {"encoder", "actor" (encoder + head)} parameter counts of each
-    encoder kind with this ModelConfig's sizes, for images of (H, W, C·K)."""
+    """{"got", "vit", "convnet"} (the study's encoders): {"encoder", "actor" (encoder + head)}
+    parameter counts of each encoder kind with this ModelConfig's sizes, for images of
+    (H, W, C·K)."""
     import jax
 
+    from eval.study.core import ENCODER
     from gtrl_common import dataclass_flags
     from gtrl_jax.complexity import count_params
     from gtrl_jax.networks import make_networks
 
     out = {}
-    for kind in ("got", "vit", "convnet"):
+    for kind in dict.fromkeys(ENCODER.values()):
         cfg = dataclass_flags.replace(model_cfg, encoder=kind, critic_layout="shared")
         params = jax.eval_shape(make_networks(cfg, image_shape).init, jax.random.PRNGKey(0))
         out[kind] = {"encoder": count_params(params["encoder"]),

@@ -6,6 +6,9 @@
     reference_forward  the same function written plainly in float64, read top to bottom
     robot              the fail-safe control loop (stale or bad readings -> zero velocity)
 
-Nothing here imports jax, flax or any other package of this project: a robot may also copy
-these files side by side and import them by their bare names.
+The encoder of a policy file is found by its kind name in gtrl_jax/encoders' registry, whose
+files hold each encoder's metadata checks, folding and fast forward pass. Nothing here, and
+nothing of gtrl_jax/encoders that these files import, imports jax, flax or gtrl_common: a robot
+installs the project without extras, or copies gtrl_jax/__init__.py, gtrl_jax/runtime/ and
+gtrl_jax/encoders/.
 """

@@ -21,9 +21,12 @@ from __future__ import annotations
 import json
 import math
 import os
+import types
 import zipfile
 
 import numpy as np
+
+from gtrl_jax import encoders  # the encoder registry: numpy + standard library only
 
 FORMAT = "gtrl-policy"
 CIL_FORMAT = "gtrl-cil"
@@ -34,7 +37,6 @@ _TUPLE_FIELDS = ("grid", "conv_channels", "actor_hidden", "critic_hidden")
 # The camera geometry, owned by the env, written into `model` too (format version 1 had it
 # there) and at the top level of the metadata.
 IMAGE_FIELDS = ("image_height", "image_width", "channels", "frames")
-ENCODERS = ("got", "vit", "convnet")
 ACTION_MAPPING = "v = (a0 + 1) / 2 * v_max; omega = a1 * omega_max"
 # The control period's range (low exclusive): a camera policy deciding every 1 ms or less, or
 # less often than every 10 s, is a damaged file (a period of 0 ran a robot loop at ~3 kHz).
@@ -95,6 +97,12 @@ def model_fields(meta: dict) -> dict:
     JSON lists turned back into tuples."""
     return {k: tuple(v) if k in _TUPLE_FIELDS and isinstance(v, list) else v
             for k, v in meta["model"].items() if k not in IMAGE_FIELDS}
+
+
+def model_config(meta: dict) -> types.SimpleNamespace:
+    """The metadata's model config as attributes (cfg.dim, cfg.grid, ...), what the encoders'
+    functions read in place of a ModelConfig (the runtime has none)."""
+    return types.SimpleNamespace(**model_fields(meta))
 
 
 def image_shape(meta: dict) -> tuple[int, int, int]:
@@ -194,116 +202,48 @@ def check_meta(meta: dict, source: str = "policy file") -> None:
 
 
 def _check_model(c: _MetaCheck, model: dict, meta: dict) -> None:
-    """The ModelConfig fields the runtime builds the actor from (those of its encoder)."""
+    """The ModelConfig fields the runtime builds the actor from: those every actor reads here,
+    its encoder's in the encoder's check_meta (gtrl_jax/encoders)."""
     m = lambda name: model.get(name)  # noqa: E731
-    kind = c.choice("model.encoder", m("encoder"), ENCODERS)
-    rows, cols = c.int_list("model.grid", m("grid"), 2)
+    kind = c.choice("model.encoder", m("encoder"), encoders.names())
     c.choice("model.goal_dim", m("goal_dim"), (2,))
     c.choice("model.action_dim", m("action_dim"), (2,))
     c.int_list("model.actor_hidden", m("actor_hidden"))
-    c.number("model.ln_eps", m("ln_eps"))   # read for every encoder when folding
+    c.number("model.ln_eps", m("ln_eps"))
     if "ln_eps" in meta and meta["ln_eps"] != m("ln_eps"):
         c.fail("ln_eps", meta["ln_eps"], f"equal to model.ln_eps = {m('ln_eps')!r}")
-    h, w = meta["image_height"], meta["image_width"]
-    if kind != "got":
-        c.integer("model.goal_embed_dim", m("goal_embed_dim"))
-    if kind == "convnet":
-        layers = c.int_list("model.conv_channels", m("conv_channels"))
-        k = c.integer("model.conv_kernel", m("conv_kernel"))
-        stride = c.integer("model.conv_stride", m("conv_stride"))
-        for _ in layers:
-            h, w = (h - k) // stride + 1, (w - k) // stride + 1
-        if min(h, w) < 1:
-            c.fail("model.conv_channels", m("conv_channels"), f"a ConvNet that leaves a feature "
-                   f"map of an {meta['image_height']}x{meta['image_width']} image (kernel {k}, "
-                   f"stride {stride})")
-        return
-    for name in ("dim", "blocks", "heads", "head_dim", "mlp_dim"):
-        c.integer(f"model.{name}", m(name))
-    if h % rows or w % cols:
-        c.fail("model.grid", m("grid"), f"a patch grid dividing the {h}x{w} image")
-    exact = c.choice("model.gelu_exact", m("gelu_exact"), (True, False))
-    if "gelu" in meta and meta["gelu"] != ("erf" if exact else "tanh"):
-        c.fail("gelu", meta["gelu"], f"{'erf' if exact else 'tanh'} (model.gelu_exact = {exact})")
-    if kind == "vit":
-        c.choice("model.vit_pool", m("vit_pool"), ("cls", "mean"))
-        if c.choice("model.vit_posemb", m("vit_posemb"), ("learned", "sincos")) == "sincos" \
-                and (m("dim") % 4 or m("dim") < 8):
-            c.fail("model.dim", m("dim"), "divisible by 4 and >= 8 for the sin-cos position "
-                   "embedding")
+    encoders.get(kind).check_meta(c, model, meta)
 
 
 # --- what an actor file must hold ---------------------------------------------------------
 
-def _linear(name: str, n_in: int, n_out: int, bias: bool = True) -> dict:
-    out = {f"{name}/kernel": (n_in, n_out)}
-    if bias:
-        out[f"{name}/bias"] = (n_out,)
-    return out
-
-
-def _norm(name: str, dim: int) -> dict:
-    return {f"{name}/scale": (dim,), f"{name}/bias": (dim,)}
-
-
 def expected_shapes(meta: dict) -> dict[str, tuple[int, ...]]:
     """Shape of every actor parameter ('encoder/...', 'actor/...') that the metadata's model
-    needs: the Flax modules of gtrl_jax/encoders.py and networks.py, written out."""
-    m = model_fields(meta)
+    needs: its encoder's (registry.Encoder.param_shapes) and the actor head's
+    (gtrl_jax/networks.py's ActorHead), written out."""
     try:
-        kind, d, goal_dim = m["encoder"], int(m["dim"]), int(m["goal_dim"])
-        h, w = int(meta["image_height"]), int(meta["image_width"])
-        in_ch = int(meta["channels"]) * int(meta["frames"])
-        rows, cols = m["grid"]
-        shapes: dict[str, tuple[int, ...]] = {}
-        if kind in ("got", "vit"):
-            patches = rows * cols
-            patch_dim = (h // rows) * (w // cols) * in_ch
-            inner = m["heads"] * m["head_dim"]
-            shapes.update(_linear("encoder/patch_embed", patch_dim, d))
-            if kind == "got":
-                shapes.update(_linear("encoder/goal_token", goal_dim, d))
-                shapes["encoder/pos_embed"] = (1 + patches, d)
-            else:
-                cls = m["vit_pool"] == "cls"
-                if cls:
-                    shapes["encoder/cls_token"] = (d,)
-                if m["vit_posemb"] == "learned":
-                    shapes["encoder/pos_embed"] = (patches + cls, d)
-            for i in range(m["blocks"]):
-                b = f"encoder/block_{i}"
-                shapes.update(_norm(f"{b}/ln1", d))
-                shapes.update(_linear(f"{b}/qkv", d, 3 * inner, bias=False))
-                shapes.update(_linear(f"{b}/out", inner, d))
-                shapes.update(_norm(f"{b}/ln2", d))
-                shapes.update(_linear(f"{b}/mlp_in", d, m["mlp_dim"]))
-                shapes.update(_linear(f"{b}/mlp_out", m["mlp_dim"], d))
-            shapes.update(_norm("encoder/ln_out", d))
-            latent = d
-        elif kind == "convnet":
-            k, c = m["conv_kernel"], in_ch
-            for i, out in enumerate(m["conv_channels"]):
-                shapes[f"encoder/conv_{i}/kernel"] = (k, k, c, out)
-                shapes[f"encoder/conv_{i}/bias"] = (out,)
-                c = out
-            latent = c
-        else:
-            raise PolicyFileError(f"unknown encoder {kind!r} in the policy metadata")
-        if kind != "got":
-            shapes.update(_linear("encoder/goal_embed", goal_dim, m["goal_embed_dim"]))
-            latent += m["goal_embed_dim"]
-        width = latent
-        for i, hidden in enumerate(m["actor_hidden"]):
+        cfg = model_config(meta)
+        encoder = encoders.find(cfg.encoder)
+        if encoder is None:
+            raise PolicyFileError(f"unknown encoder {cfg.encoder!r} in the policy metadata")
+        shapes = {f"encoder/{name}": tuple(shape)
+                  for name, shape in encoder.param_shapes(cfg, image_shape(meta)).items()}
+        width = encoder.latent_dim(cfg)
+        for i, hidden in enumerate(cfg.actor_hidden):
             shapes.update(_linear(f"actor/hidden_{i}", width, hidden))
             width = hidden
-        shapes.update(_linear("actor/mean", width, m["action_dim"]))
-        shapes.update(_linear("actor/log_std", width, m["action_dim"]))
-    except (KeyError, TypeError, ValueError) as e:
+        shapes.update(_linear("actor/mean", width, cfg.action_dim))
+        shapes.update(_linear("actor/log_std", width, cfg.action_dim))
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
         if isinstance(e, PolicyFileError):
             raise
         raise PolicyFileError(f"the policy metadata is incomplete or malformed "
                               f"({type(e).__name__}: {e})") from None
     return shapes
+
+
+def _linear(name: str, n_in: int, n_out: int) -> dict:
+    return {f"{name}/kernel": (n_in, n_out), f"{name}/bias": (n_out,)}
 
 
 def validate(meta: dict, arrays: dict, source: str = "policy file") -> None:
@@ -352,6 +292,6 @@ def payload(arrays: dict, meta: dict) -> dict:
 
 
 __all__ = ["FORMAT", "CIL_FORMAT", "FORMAT_VERSION", "META_KEY", "IMAGE_FIELDS",
-           "PolicyFileError", "read", "model_fields", "image_shape", "policy_meta", "check_meta",
-           "expected_shapes", "validate", "check_finite", "payload", "ENCODERS", "ACTION_MAPPING",
+           "PolicyFileError", "read", "model_fields", "model_config", "image_shape", "policy_meta",
+           "check_meta", "expected_shapes", "validate", "check_finite", "payload", "ACTION_MAPPING",
            "CONTROL_PERIOD_RANGE"]

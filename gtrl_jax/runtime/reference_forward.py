@@ -5,7 +5,7 @@
     a = act_normalized(meta, params, image_stack, goal)   # tanh(mean) in [-1, 1]^2
 
 This is the function that gtrl_jax/runtime/inference.py computes fast (after weight_folding.py's
-rewrites), and that the Flax modules (gtrl_jax/encoders.py, networks.py) train. It follows
+rewrites), and that the Flax modules (gtrl_jax/encoders/, networks.py) train. It follows
 the paper: patches x_p of the stacked image (8×8 grid, row-major), the goal token
 t_0 = W_g g + b_g, tokens z_0 = [t_0; E x_p] + pos, L pre-norm blocks
     z' = z + MSA(LN(z)),   z = z' + MLP(LN(z')),   MLP(u) = W_2 GELU(W_1 u + b_1) + b_2,
@@ -15,6 +15,11 @@ deterministic action is tanh(mean). ViT: a class token (or mean pooling) instead
 token and the goal embedded beside the latent; ConvNet: ReLU convolutions, global average
 pooling, the goal embedded beside. float64 throughout, no shortcut: slow, and that is fine.
 numpy + standard library only.
+
+It covers the built-in encoders (LATENTS) and uses none of their code: it is written from the
+equations, one file to read in one sitting, so that the fast pass is checked against code it
+does not share. An encoder added through the registry (gtrl_jax/encoders) runs in the fast
+runtime without an entry here.
 """
 from __future__ import annotations
 
@@ -22,12 +27,8 @@ import math
 
 import numpy as np
 
-try:
-    from gtrl_jax.runtime import policy_file
-    from gtrl_jax.runtime.weight_folding import sincos_posemb
-except ImportError:  # pragma: no cover - the copied-files layout
-    import policy_file
-    from weight_folding import sincos_posemb
+from gtrl_jax.encoders.vit import sincos_posemb
+from gtrl_jax.runtime import policy_file
 
 _erf = np.vectorize(math.erf)
 
@@ -89,26 +90,34 @@ def patches(image, rows, cols):
     return x.reshape(rows * cols, ph * pw * c) / 255.0
 
 
-def transformer_latent(p, m, image, goal):
-    """GoT: LN(goal token after the blocks); ViT: [LN(class token or token mean), W goal]."""
-    rows, cols = m["grid"]
-    x = linear(p, "encoder/patch_embed", patches(image, rows, cols))
-    if m["encoder"] == "got":
-        x = np.concatenate([linear(p, "encoder/goal_token", goal)[None], x])
-    else:
-        if m["vit_posemb"] == "sincos":
-            x = x + sincos_posemb(rows, cols, m["dim"])
-        if m["vit_pool"] == "cls":
-            x = np.concatenate([p["encoder/cls_token"][None], x])
+def transformer(p, m, x):
+    """The token sequence x (T, D), position embedding added when learned, through the blocks."""
     if "encoder/pos_embed" in p:
         x = x + p["encoder/pos_embed"]
     for i in range(m["blocks"]):
         x = block(p, f"encoder/block_{i}", x, m)
-    readout = x.mean(0) if m["encoder"] == "vit" and m["vit_pool"] == "mean" else x[0]
-    latent = layer_norm(p, "encoder/ln_out", readout, m["ln_eps"])
-    if m["encoder"] == "vit":
-        latent = np.concatenate([latent, linear(p, "encoder/goal_embed", goal)])
-    return latent
+    return x
+
+
+def got_latent(p, m, image, goal):
+    """GoT: the goal token t_0 = W_g g + b_g before the patches; LN(t_0 after the blocks)."""
+    x = linear(p, "encoder/patch_embed", patches(image, *m["grid"]))
+    x = transformer(p, m, np.concatenate([linear(p, "encoder/goal_token", goal)[None], x]))
+    return layer_norm(p, "encoder/ln_out", x[0], m["ln_eps"])
+
+
+def vit_latent(p, m, image, goal):
+    """ViT: [LN(class token, or the mean of the tokens, after the blocks), W goal]."""
+    rows, cols = m["grid"]
+    x = linear(p, "encoder/patch_embed", patches(image, rows, cols))
+    if m["vit_posemb"] == "sincos":
+        x = x + sincos_posemb(rows, cols, m["dim"])
+    if m["vit_pool"] == "cls":
+        x = np.concatenate([p["encoder/cls_token"][None], x])
+    x = transformer(p, m, x)
+    readout = x.mean(0) if m["vit_pool"] == "mean" else x[0]
+    return np.concatenate([layer_norm(p, "encoder/ln_out", readout, m["ln_eps"]),
+                           linear(p, "encoder/goal_embed", goal)])
 
 
 def convnet_latent(p, m, image, goal):
@@ -126,15 +135,17 @@ def convnet_latent(p, m, image, goal):
     return np.concatenate([x.mean(axis=(0, 1)), linear(p, "encoder/goal_embed", goal)])
 
 
+LATENTS = {"got": got_latent, "vit": vit_latent, "convnet": convnet_latent}
+
+
 def act_normalized(meta, p, image_stack, goal) -> np.ndarray:
     """tanh(mean) of the actor for one uint8 (H, W, C·K) image stack and goal (d̂, Δφ̂)."""
     m = policy_file.model_fields(meta)
-    image = np.asarray(image_stack, np.float64)
-    goal = np.asarray(goal, np.float64)
-    if m["encoder"] == "convnet":
-        x = convnet_latent(p, m, image, goal)
-    else:
-        x = transformer_latent(p, m, image, goal)
+    if m["encoder"] not in LATENTS:
+        raise ValueError(f"the plain forward pass covers the encoders {sorted(LATENTS)}, not "
+                         f"{m['encoder']!r} (the fast runtime, inference.load, runs every "
+                         f"registered encoder)")
+    x = LATENTS[m["encoder"]](p, m, np.asarray(image_stack, np.float64), np.asarray(goal, np.float64))
     for i in range(len(m["actor_hidden"])):
         x = np.maximum(linear(p, f"actor/hidden_{i}", x), 0.0)
     return np.tanh(linear(p, "actor/mean", x))
