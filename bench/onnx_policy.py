@@ -5,7 +5,7 @@
     save_onnx("policy.npz", "policy.onnx", "plain")
 
 The graph computes what `gtrl_jax.runtime.inference.Policy.act_normalized(image, goal)` computes, but
-follows the Flax model literally (gtrl_jax/encoders.py, networks.py) instead of the runtime's
+follows the Flax model literally (gtrl_jax/encoders/, networks.py) instead of the runtime's
 folded weights: inputs `image` uint8 (H, W, C·K) and `goal` float32 (2,), output `action`
 float32 (2,) = tanh(actor mean). Tokens are (T, D) matrices (batch 1, no batch axis).
 

@@ -1,6 +1,6 @@
 """Independent float64 numpy forward passes of the encoders and heads, for the tests.
 
-Written from the equations in gtrl_jax/encoders.py's docstring (and the reference PyTorch
+Written from the equations in gtrl_jax/encoders/'s docstrings (and the reference PyTorch
 code), not from the Flax code: explicit patch slicing, per-head loops, erf from `math`.
 `params` are the nested dicts that `Networks.init` returns (converted to float64 here);
 `cfg` is a ModelConfig, read only for its numbers.

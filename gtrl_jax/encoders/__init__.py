@@ -30,7 +30,11 @@ the Flax modules are checked against code they do not share.
 """
 from __future__ import annotations
 
-from gtrl_jax.encoders import convnet, got, registry, vit  # noqa: F401  (registers the built-ins)
+from gtrl_jax.encoders import registry
+# The built-ins register on import, in this order (the order of names() and the CLI choices).
+from gtrl_jax.encoders import got  # noqa: F401
+from gtrl_jax.encoders import vit  # noqa: F401
+from gtrl_jax.encoders import convnet  # noqa: F401
 from gtrl_jax.encoders.registry import Encoder, find, get, names, register
 from gtrl_jax.encoders.vit import sincos_posemb
 
