@@ -49,10 +49,10 @@ def main() -> int:
     from envs.expert import Expert
     from envs.nav_env import make_env
     from eval.evaluate import evaluate_expert, evaluate_imitation, evaluate_run
-    from train import demos as demos_io
+    from train import demonstrations
     from train import pretrain as pt
     from train import train_config as tc
-    from train.demos import collect
+    from train.demonstrations import collect
     from train.run import train
 
     out = pathlib.Path(args.out)
@@ -89,14 +89,15 @@ def main() -> int:
     def do_collect():
         frames, goal, action, start, stats = collect(env, expert, args.world, args.episodes,
                                                      seed=0, noise=args.noise, batch=100)
-        demos_io.save(out / "demos", frames, goal, action, start,
-                      {"world": args.world, "seed": 0, "count": args.episodes, "noise": args.noise,
-                       "env": dataclasses.asdict(base.env), "collection": stats})
+        demonstrations.save(out / "demos", frames, goal, action, start,
+                            {"world": args.world, "seed": 0, "count": args.episodes,
+                             "noise": args.noise, "env": dataclasses.asdict(base.env),
+                             "collection": stats})
         return {"steps": int(len(frames)), **stats}
     res["collect"] = phase("collect", do_collect)
 
     def do_pretrain():
-        d = demos_io.load(out / "demos")
+        d = demonstrations.load(out / "demos")
         cfg = pt.PretrainConfig(epochs=args.pretrain_epochs, patience=args.patience)
         s = pt.pretrain(d, base.model, cfg, out / "pretrain", kind="got")
         return {k: s[k] for k in ("best_val_rmse", "untrained_val_rmse", "best_epoch", "epochs_run")}

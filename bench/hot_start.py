@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     from envs.expert import Expert
     from envs.nav_env import make_env
     from eval.evaluate import evaluate_imitation
-    from train import demos as demos_io
+    from train import demonstrations
     from train import pretrain as pt
     from train import train_config as tc
     from train.train_config import HOT_START
@@ -66,11 +66,12 @@ def main(argv=None) -> int:
     res = {"device": str(jax.devices()[0].device_kind), "args": vars(args), "variants": {}}
     t0 = time.perf_counter()
     if not (out / "demos" / "manifest.json").is_file():
-        frames, goal, action, start, stats = demos_io.collect(env, Expert(env), args.world,
-                                                              args.episodes, seed=0, batch=100)
-        demos_io.save(out / "demos", frames, goal, action, start,
-                      {"world": args.world, "env": dataclasses.asdict(base.env), "collection": stats})
-    demos = demos_io.load(out / "demos")
+        frames, goal, action, start, stats = demonstrations.collect(
+            env, Expert(env), args.world, args.episodes, seed=0, batch=100)
+        demonstrations.save(out / "demos", frames, goal, action, start,
+                            {"world": args.world, "env": dataclasses.asdict(base.env),
+                             "collection": stats})
+    demos = demonstrations.load(out / "demos")
     policies = {}
     for fit in (False, True):
         folder = out / f"pretrain_{'fit' if fit else 'plain'}"

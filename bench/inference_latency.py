@@ -201,13 +201,13 @@ def main() -> None:
     from gtrl_jax.model_config import ModelConfig
     from gtrl_jax.networks import make_networks
 
-    cfg, cam = ModelConfig(encoder=args.model), EnvConfig()  # the default camera: RGB 160x120 x4
-    shape = (cam.image_height, cam.image_width, cam.channels * cam.frames)
+    cfg, env_config = ModelConfig(encoder=args.model), EnvConfig()  # the default: RGB 160x120 x4
+    shape = env_config.image_shape
     params = make_networks(cfg, shape).init(jax.random.PRNGKey(0))
     models = {}
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "policy.npz")
-        export_policy(params, cfg, path, cam)
+        export_policy(params, cfg, path, env_config)
         policy = inference.load(path)
         if args.peer:
             import onnx
@@ -218,8 +218,9 @@ def main() -> None:
     rng = np.random.default_rng(0)
     inputs = [(rng.integers(0, 256, shape, np.uint8),  # goal (d̂, Δφ̂) in [0, 1] x [-1, 1]
                rng.uniform((0.0, -1.0), (1.0, 1.0)).astype(np.float32)) for _ in range(16)]
-    stacker = FrameStacker(cam.image_height, cam.image_width, cam.channels, cam.frames)
-    frames = [rng.integers(0, 256, (cam.image_height, cam.image_width, 3), np.uint8)
+    stacker = FrameStacker(env_config.image_height, env_config.image_width, env_config.channels,
+                           env_config.frames)
+    frames = [rng.integers(0, 256, (env_config.image_height, env_config.image_width, 3), np.uint8)
               for _ in range(16)]
 
     # runtimes: (name, call(image, goal) -> action); numpy alone keeps timing `act` as before

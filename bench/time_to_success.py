@@ -36,20 +36,20 @@ def _pretrained(cfg, world: str, episodes: int, epochs: int, folder: pathlib.Pat
 
     from envs.expert import Expert
     from envs.nav_env import make_env
-    from train import demos as demos_io
+    from train import demonstrations
     from train import pretrain as pt
-    from train.demos import collect
+    from train.demonstrations import collect
 
     t0 = _now()
     env = make_env(world, cfg.env)
     frames, goal, action, start, stats = collect(env, Expert(env), world, episodes, seed=0,
                                                  batch=min(episodes, 100))
-    demos_io.save(folder / "demos", frames, goal, action, start,
-                  {"world": world, "seed": 0, "count": episodes, "noise": 0.0,
-                   "env": dataclasses.asdict(cfg.env), "collection": stats})
+    demonstrations.save(folder / "demos", frames, goal, action, start,
+                        {"world": world, "seed": 0, "count": episodes, "noise": 0.0,
+                         "env": dataclasses.asdict(cfg.env), "collection": stats})
     collect_s = _now() - t0
     t0 = _now()
-    summary = pt.pretrain(demos_io.load(folder / "demos"), cfg.model,
+    summary = pt.pretrain(demonstrations.load(folder / "demos"), cfg.model,
                           pt.PretrainConfig(epochs=epochs), folder / "pretrain", kind="got")
     return {"policy": folder / "pretrain" / "policy.npz", "collect_s": collect_s,
             "pretrain_s": _now() - t0, "demo_steps": int(len(frames)),

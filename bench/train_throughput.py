@@ -192,7 +192,7 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     report = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
               "devices": len(jax.devices()), "jax": jax.__version__, "args": vars(args),
-              "image": [paper.env.image_height, paper.env.image_width, paper.env.channels],
+              "image": list(paper.env.frame_shape),
               "results": {}, "skipped": []}
 
     def phase(name, fn):

@@ -8,6 +8,7 @@ from typing import Literal
 
 from gtrl_common import dataclass_flags
 from gtrl_common.errors import check
+from gtrl_jax.runtime import frame_stack
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,6 +230,16 @@ class EnvConfig:
         check(self.goal_max_distance >= self.goal_min_distance,
               f"EnvConfig.goal_max_distance ({self.goal_max_distance}) must be >= "
               f"goal_min_distance ({self.goal_min_distance})")
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """(H, W, C) of one camera frame."""
+        return self.image_height, self.image_width, self.channels
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """(H, W, C·K) of obs['image'], the stack of `frames` frames: what the networks take."""
+        return frame_stack.stack_shape(self.frame_shape, self.frames)
 
     def _check_randomization(self) -> None:
         """What the randomisation may do to this camera (its own ranges check themselves)."""

@@ -36,6 +36,7 @@ import numpy as np
 
 from gtrl_common.errors import check
 from gtrl_common.errors import GTRLError
+from gtrl_jax.runtime import frame_stack
 
 def _jax():
     """(jax, jax.numpy), imported on first use: `gtrl --help` builds ExpertConfig's flags without jax."""
@@ -309,8 +310,8 @@ def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, r
         return jax.vmap(lambda kk, a: noisy_action(kk, a, noise_std))(k, clean), clean
 
     def record_step(state, clean):
-        return {"frame": _to_uint8(state.obs["image"][..., -ch:]), "goal": state.obs["goal"],
-                "action": clean}
+        return {"frame": _to_uint8(frame_stack.newest(state.obs["image"], ch)),
+                "goal": state.obs["goal"], "action": clean}
 
     return run_episodes(env, keys, max_steps, policy, record_step if record else None, begin,
                         slots)

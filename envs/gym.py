@@ -84,8 +84,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from envs import EnvConfig, NavEnv, State, World, footprint_clearance, make_env
-from envs.wrappers import batched_autoreset_step
+from envs.wrappers import batched_autoreset_step, final_observation
 from gtrl_common.errors import GTRLError
+from gtrl_jax.runtime import frame_stack
 
 ENV_ID = "GTRL/Nav-v0"
 _OPTION_KEYS = ("pose", "goal")
@@ -141,7 +142,7 @@ def _compiled(world, config, overrides: dict) -> _Compiled:
 
 def _spaces(cfg: EnvConfig) -> tuple[spaces.Dict, spaces.Box]:
     """(observation_space, action_space) of one env."""
-    image = spaces.Box(0, 255, (cfg.image_height, cfg.image_width, cfg.channels * cfg.frames), np.uint8)
+    image = spaces.Box(0, 255, cfg.image_shape, np.uint8)
     goal = spaces.Box(np.array([0.0, -1.0], np.float32), np.array([1.0, 1.0], np.float32), dtype=np.float32)
     return spaces.Dict({"image": image, "goal": goal}), spaces.Box(-1.0, 1.0, (2,), np.float32)
 
@@ -168,7 +169,7 @@ def _episode_overrides(overrides: dict, max_episode_steps: int | None) -> dict:
 
 def sb3_image_problems(cfg: EnvConfig) -> list[str]:
     """Why SB3's default extractor cannot take this camera's image ([] when it can)."""
-    h, w, c = cfg.image_height, cfg.image_width, cfg.channels * cfg.frames
+    h, w, c = cfg.image_shape
     problems = []
     if min(h, w) < NATURE_CNN_MIN_SIDE:
         problems.append(f"its NatureCNN needs image_width and image_height >= {NATURE_CNN_MIN_SIDE} "
@@ -193,7 +194,7 @@ _LIBRARIES = {"envs", "gymnasium", "stable_baselines3"}
 
 def warn_small_image(cfg: EnvConfig) -> None:
     """One SmallImageWarning per camera shape and process if SB3's default extractor can't take it."""
-    shape = (cfg.image_height, cfg.image_width, cfg.channels * cfg.frames)
+    shape = cfg.image_shape
     problems = sb3_image_problems(cfg)
     if not problems or shape in _WARNED_SHAPES:
         return
@@ -233,7 +234,7 @@ def _host_obs(obs: dict) -> dict:
 
 def _newest_frame(image: np.ndarray, channels: int) -> np.ndarray:
     """The newest frame of a (..., H, W, C*K) stack as uint8 (..., H, W, 3) (grey repeated)."""
-    frame = np.array(image[..., -channels:], np.uint8)
+    frame = np.array(frame_stack.newest(image, channels), np.uint8)
     return np.repeat(frame, 3, axis=-1) if channels == 1 else frame
 
 
@@ -393,8 +394,7 @@ def _vector_step(env: NavEnv, states: State, actions, with_final: bool):
     }
     final_obs = None
     if with_final:
-        render = jax.vmap(lambda f: env.observe(f["key"], f["pose"], f["goal_xy"], f["data"],
-                                                f["prev_image"], look=f["dr"], peds=f["peds"]))
+        render = jax.vmap(lambda f: final_observation(env, f))
         final_obs = jax.lax.cond(jnp.any(tr.done > 0), render,
                                  lambda f: jax.tree_util.tree_map(jnp.zeros_like, new.obs), final)
     return new, out, final_obs

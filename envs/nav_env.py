@@ -42,6 +42,7 @@ from envs.world import World, world_arrays
 from envs.world_catalog import load_world
 from gtrl_common import dataclass_flags
 from gtrl_common.errors import GTRLError
+from gtrl_jax.runtime import frame_stack
 
 
 @struct.dataclass
@@ -108,8 +109,7 @@ class NavEnv:
     # ------------------------------------------------------------------ sizes (Brax API)
     @property
     def observation_size(self) -> dict:
-        cfg = self.config
-        return {"image": (cfg.image_height, cfg.image_width, cfg.channels * cfg.frames), "goal": (2,)}
+        return {"image": self.config.image_shape, "goal": (2,)}
 
     @property
     def action_size(self) -> int:
@@ -245,14 +245,14 @@ class NavEnv:
         cfg = self.config
         moving = None if peds is None else (peds["xy"], pedestrians.shading_rows(peds["xy"], cfg))
         frame = self.renderer.render(pose, key, data, look, moving)
-        repeated = jnp.tile(frame, (1, 1, cfg.frames))
+        repeated = frame_stack.first_stack(frame, cfg.frames, jnp)
         if prev_image is None:
             image = repeated
         else:
             if look is not None and cfg.randomization.frame_drop_p > 0:  # the camera repeats a frame
                 dropped, _ = randomization.step_coins(key, cfg)
-                frame = jnp.where(dropped, prev_image[..., -cfg.channels:], frame)
-            image = jnp.concatenate([prev_image[..., cfg.channels:], frame], axis=-1)
+                frame = jnp.where(dropped, frame_stack.newest(prev_image, cfg.channels), frame)
+            image = frame_stack.push(prev_image, frame, cfg.channels, jnp)
             if first is not None:
                 image = jnp.where(first, repeated, image)
         return {"image": image, "goal": goal_state(pose, goal, cfg.lambda_goal)}

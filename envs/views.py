@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from gtrl_jax.runtime import frame_stack
+
 
 def top_down_map(world, poses, height_px: int, numbers: bool = True):
     """PIL image of the world seen from above with the poses drawn as numbered arrows."""
@@ -71,7 +73,7 @@ def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int
         first = jax.tree_util.tree_map(lambda x: x[0], states.info)
         states = jax.jit(jax.vmap(env.reset_to, in_axes=(0, None, None)))(
             keys, first["pose"], first["goal_xy"])
-    frames = np.asarray(states.obs["image"][..., -config.channels:])  # each stack's newest frame
+    frames = np.asarray(frame_stack.newest(states.obs["image"], config.channels))
     poses = np.asarray(states.info["pose"])
     grid = frame_grid(frames, [f"{i}: x={x:.1f} y={y:.1f} yaw={math.degrees(yaw):.0f}deg"
                                for i, (x, y, yaw) in enumerate(poses)], cols, scale)
@@ -97,7 +99,7 @@ def walk_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, 
     frames, poses, tracks = [], [], []
     for t in range(count * every):
         if t % every == 0:
-            frames.append(np.asarray(state.obs["image"][..., -config.channels:]))
+            frames.append(np.asarray(frame_stack.newest(state.obs["image"], config.channels)))
             poses.append(np.asarray(state.info["pose"]))
         if "peds" in state.info:
             tracks.append(np.asarray(state.info["peds"]["xy"]))

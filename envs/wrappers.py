@@ -7,7 +7,8 @@ on done, the returned state's obs is the FIRST observation of the new episode (f
 repeated `frames` times), while reward, done, success, collision and truncation describe
 the step that just ended (Brax's convention). The ended episode's last image is not
 rendered — that would double the rendering cost; a learner that bootstraps time-outs
-should drop transitions with info['truncation'] = 1 or treat them as it sees fit.
+should drop transitions with info['truncation'] = 1, or render it where it needs it:
+`autoreset_step` / `batched_autoreset_step` also return what `final_observation` needs.
 
 `VmapWrapper(AutoReset(env))` (and the training loop, the gym vector env, `gtrl bench-env`)
 step through `batched_autoreset_step`: the same numbers as vmapping AutoReset's step, but the
@@ -58,11 +59,19 @@ def autoreset_step(env, state: State, action):
 
     One render per step: where the step ended an episode the returned state already holds the
     new episode's first observation. The third value holds the ended episode's final pose,
-    goal, physics data and noise key, so a trainer can render its true last frame
-    (train/loop.py does, for time-outs, whose TD target bootstraps from it)."""
+    goal, physics data and noise key, so a trainer can render its true last frame with
+    `final_observation` (train/loop.py does, for time-outs, whose TD target bootstraps from it)."""
     base = env.unwrapped
     tr = base.transition(state, action)
     return _finish(base, state, tr, new_episode(base, tr.key_reset))
+
+
+def final_observation(env, final):
+    """The observation the ended episode would have shown next (its true s_T), from the third
+    value of `autoreset_step` (one env; vmap it for a batch)."""
+    base = env.unwrapped
+    return base.observe(final["key"], final["pose"], final["goal_xy"], final["data"],
+                        final["prev_image"], look=final["dr"], peds=final["peds"])
 
 
 def batched_autoreset_step(env, states: State, actions, chunk: int | None = None):

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from eval import attention as att
+from gtrl_jax.runtime import frame_stack
 
 __all__ = ["mirrored_goal", "swapped_goal", "readout_recorder", "episode_metrics",
            "agent_metrics", "goal_figure", "attentive"]
@@ -76,7 +77,7 @@ def readout_recorder(env, nets, max_steps: int, jit_options: dict | None = None)
             return distributions.deterministic_action(mean), aux
 
         def record(state, aux):
-            return {"frame": state.obs["image"][..., -ch:], "goal": state.obs["goal"],
+            return {"frame": frame_stack.newest(state.obs["image"], ch), "goal": state.obs["goal"],
                     "goal_swapped": swapped_goal(state.obs["goal"], jnp), **aux}
 
         return run_episodes(env, keys, max_steps, policy, record)

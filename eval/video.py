@@ -19,6 +19,7 @@ import numpy as np
 
 from gtrl_common.errors import GTRLError
 from gtrl_common.atomic import umask_mode
+from gtrl_jax.runtime import frame_stack
 
 
 def record_episodes(env, nets, params, keys, max_steps: int,
@@ -42,7 +43,7 @@ def record_episodes(env, nets, params, keys, max_steps: int,
         return jnp.tanh(mean), attention[-1][:, :, 0, 1:].mean(axis=1)
 
     def record(state, attention):
-        return {"frame": state.obs["image"][..., -ch:], "pose": state.info["pose"],
+        return {"frame": frame_stack.newest(state.obs["image"], ch), "pose": state.info["pose"],
                 "goal": state.obs["goal"], "attention": attention}
 
     run = jax.jit(lambda k: run_episodes(env, k, max_steps, policy, record), **(jit_options or {}))

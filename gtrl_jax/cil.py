@@ -75,12 +75,12 @@ class CILPolicy:
         return self.net.apply({"params": params["cil"]}, obs)
 
 
-def save(params, model_cfg: ModelConfig, path, camera) -> None:
+def save(params, model_cfg: ModelConfig, path, env_config) -> None:
     """Write CIL parameters + meta to `path` (a policy file of format 'gtrl-cil', atomic);
-    `camera`: the EnvConfig of the demonstrations (see policy_file.policy_meta)."""
+    `env_config`: the EnvConfig of the demonstrations (see policy_file.policy_meta)."""
     from gtrl_jax.export import flatten, write_policy_file
 
-    meta = policy_file.policy_meta(dataclasses.asdict(model_cfg), camera, fmt=FORMAT)
+    meta = policy_file.policy_meta(dataclasses.asdict(model_cfg), env_config, fmt=FORMAT)
     write_policy_file(path, flatten(params), meta)
 
 

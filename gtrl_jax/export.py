@@ -40,20 +40,22 @@ def write_policy_file(path, arrays: dict, meta: dict) -> None:
     write_atomic(path, lambda f: np.savez(f, **data), suffix=".npz")
 
 
-def export_policy(params, model_cfg: ModelConfig, out_path, camera, source: str = "") -> dict:
+def export_policy(params, model_cfg: ModelConfig, out_path, env_config,
+                  source: str = "") -> dict:
     """Write the actor of `params` ({'encoder', 'actor', ...}) to `out_path`; returns the meta.
 
-    `camera`: the EnvConfig the policy was trained with (its image geometry, action mapping
+    `env_config`: the EnvConfig the policy was trained with (its image geometry, action mapping
     and goal normaliser go into the metadata: what the robot runtime must match)."""
     missing = [k for k in ("encoder", "actor") if k not in params]
     if missing:
         raise GTRLError(f"parameters lack {missing}: export needs the actor's 'encoder' and 'actor'")
     for name in ("v_max", "omega_max", "lambda_goal"):
-        value = getattr(camera, name)
+        value = getattr(env_config, name)
         if not (np.isfinite(value) and value > 0):
             raise GTRLError(f"{name} must be a positive number, got {value!r}")
     arrays = flatten({"encoder": params["encoder"], "actor": params["actor"]})
-    meta = policy_file.policy_meta(dataclasses.asdict(model_cfg), camera, source=source)
+    meta = policy_file.policy_meta(dataclasses.asdict(model_cfg), env_config,
+                                   source=source)
     meta["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     try:
         policy_file.validate(meta, arrays, "refusing to export")

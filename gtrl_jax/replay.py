@@ -5,7 +5,8 @@ observation) and its goal; a slot that ends a transition also holds the action t
 the reward and the terminal flag. An episode of L transitions therefore costs L + 1 slots: one
 for its first observation (step 0) and one per transition (step t = 1..L holds s_t). At sampling
 time the stacks of s_{t-1} (obs) and s_t (next obs) are rebuilt from the K + 1 frames
-s_{t-K} … s_t, clamped at s_0 — exactly the env's rule that a reset repeats its first frame.
+s_{t-K} … s_t, clamped at s_0 — exactly the env's rule that a reset repeats its first frame
+(both through gtrl_jax/runtime/frame_stack.py).
 
 Because the transition slot holds the true s_t, time-outs and terminals keep their real final
 observation (the auto-reset's new first observation goes to a fresh step-0 slot), so a time-out
@@ -27,6 +28,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gtrl_common.errors import check
+from gtrl_jax.runtime import frame_stack
 
 
 @struct.dataclass
@@ -84,8 +86,7 @@ def nbytes(state: ReplayState) -> int:
 
 
 def _newest_frame(image: jax.Array, stack: int) -> jax.Array:
-    channels = image.shape[-1] // stack
-    return image[..., image.shape[-1] - channels:]
+    return frame_stack.newest(image, image.shape[-1] // stack)
 
 
 def _insert_stream(frames, goal, action_buf, reward_buf, terminal_buf, step, ptr, count, open_,
@@ -145,12 +146,6 @@ def size(state: ReplayState) -> jax.Array:
     return jnp.sum(valid_mask(state), dtype=jnp.int32)
 
 
-def _stack(frames: jax.Array) -> jax.Array:
-    """(B, K, H, W, C) -> (B, H, W, K*C), oldest frame in the first channels."""
-    b, k, h, w, c = frames.shape
-    return jnp.transpose(frames, (0, 2, 3, 1, 4)).reshape(b, h, w, k * c)
-
-
 def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Batch:
     """Uniform sample with replacement over all valid transitions of all env streams.
 
@@ -165,15 +160,16 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Batch:
     env, slot = flat // slots, flat % slots
     t = state.step[env, slot]
     k = state.stack
-    # Frames s_{t-K} .. s_t clamped at s_0: slot of s_u is slot - (t - u).
-    u_steps = jnp.maximum(t[:, None] - k + jnp.arange(k + 1)[None, :], 0)
+    # Frames s_{t-K} .. s_t clamped at s_0 (the stacks of s_{t-1} and s_t): slot of s_u is
+    # slot - (t - u).
+    u_steps = frame_stack.history(t, k + 1, jnp)
     idx = (slot[:, None] - (t[:, None] - u_steps)) % slots
     frames = state.frames[env[:, None], idx]                     # (B, K+1, H, W, C)
     goals = state.goal[env[:, None], idx[:, -2:]]                # goals of s_{t-1}, s_t
     return Batch(
-        obs={"image": _stack(frames[:, :k]), "goal": goals[:, 0]},
+        obs={"image": frame_stack.from_frames(frames[:, :k], jnp), "goal": goals[:, 0]},
         action=state.action[env, slot],
         reward=state.reward[env, slot],
         terminal=state.terminal[env, slot].astype(jnp.float32),
-        next_obs={"image": _stack(frames[:, 1:]), "goal": goals[:, 1]},
+        next_obs={"image": frame_stack.from_frames(frames[:, 1:], jnp), "goal": goals[:, 1]},
     )

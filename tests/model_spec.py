@@ -45,7 +45,7 @@ class Spec:
         return self.model.conv_feature_size(self.image_shape)
 
     @property
-    def camera(self):
+    def env_config(self):
         """An EnvConfig with this geometry (what exports read the image size from)."""
         from envs.env_config import EnvConfig
         return EnvConfig(**{k: getattr(self, k) for k in GEOMETRY})

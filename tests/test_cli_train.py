@@ -184,7 +184,7 @@ def test_print_config_of_a_preset_and_the_hot_start_defaults(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_pretrain_preset_takes_that_presets_model(tmp_path, capsys):
-    from test_demos import tiny_demos_dir
+    from test_demonstrations import tiny_demos_dir
     out = tmp_path / "pre"
     assert cli.main(["pretrain", "--demos", tiny_demos_dir(), "--preset", "smoke", "--epochs", "1",
                      "--out", str(out)]) == 0

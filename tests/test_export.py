@@ -45,7 +45,7 @@ def exported(request, tmp_path_factory):
     cfg, nets = tiny(request.param)
     params = nets.init(jax.random.PRNGKey(3))
     path = tmp_path_factory.mktemp("export") / f"{request.param}.npz"
-    export_policy(params, cfg.model, path, cfg.camera, source="test")
+    export_policy(params, cfg.model, path, cfg.env_config, source="test")
     return cfg, params, path
 
 
@@ -103,7 +103,7 @@ def test_runtime_folds_hold_for_perturbed_weights(variant, tmp_path):
     for gain, shift in ((1.0, False), (4.0, True)):
         noisy = _perturbed(params, jax.random.PRNGKey(5), gain)
         path = tmp_path / f"g{gain}.npz"
-        export_policy(noisy, cfg.model, path, cfg.camera, source="test")
+        export_policy(noisy, cfg.model, path, cfg.env_config, source="test")
         policy = inference.load(path)
         assert [b["softmax_shift"] for b in policy.blocks] == [shift] * cfg.blocks
         twin = JaxPolicy(noisy, cfg.model, cfg.image_shape, **ACTION)
@@ -157,17 +157,17 @@ def test_bad_inputs_are_value_errors(exported, tmp_path):
 def test_export_refuses_bad_params_and_is_atomic(exported, tmp_path):
     cfg, params, path = exported
     with pytest.raises(GTRLError):
-        export_policy({"actor": params["actor"]}, cfg.model, tmp_path / "x.npz", cfg.camera)
+        export_policy({"actor": params["actor"]}, cfg.model, tmp_path / "x.npz", cfg.env_config)
     nan_params = jax.tree_util.tree_map(lambda a: a * np.nan, params)
     target = tmp_path / "good.npz"
-    export_policy(params, cfg.model, target, cfg.camera)
+    export_policy(params, cfg.model, target, cfg.env_config)
     before = target.read_bytes()
     with pytest.raises(GTRLError, match="non-finite"):
-        export_policy(nan_params, cfg.model, target, cfg.camera)
+        export_policy(nan_params, cfg.model, target, cfg.env_config)
     assert target.read_bytes() == before  # a failed export never overwrites a good one
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".tmp")] == []
     with pytest.raises(GTRLError, match="does not exist"):
-        export_policy(params, cfg.model, tmp_path / "no" / "dir.npz", cfg.camera)
+        export_policy(params, cfg.model, tmp_path / "no" / "dir.npz", cfg.env_config)
 
 
 def test_runtime_imports_without_jax(exported):

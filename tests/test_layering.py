@@ -3,7 +3,8 @@ needs numpy and the standard library only. Every import counts, also those insid
 
     gtrl_common  <-  envs  <-  train  <-  eval  <-  cli
     gtrl_common  <-  gtrl_jax  <-  train
-    gtrl_jax.runtime: numpy and the standard library only
+    gtrl_jax.runtime: numpy and the standard library only, so every layer may import it
+    (envs does: its frame stacks are the robot's, gtrl_jax.runtime.frame_stack)
 """
 import ast
 import pathlib
@@ -13,14 +14,16 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli")
+RUNTIME_LAYER = "gtrl_jax.runtime"
 # layer -> the layers it may import (besides itself)
 ALLOWED = {
+    RUNTIME_LAYER: set(),
     "gtrl_common": set(),
-    "envs": {"gtrl_common"},
-    "gtrl_jax": {"gtrl_common"},
-    "train": {"gtrl_common", "envs", "gtrl_jax"},
-    "eval": {"gtrl_common", "envs", "gtrl_jax", "train"},
-    "cli": {"gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli"},
+    "envs": {"gtrl_common", RUNTIME_LAYER},
+    "gtrl_jax": {"gtrl_common", RUNTIME_LAYER},
+    "train": {"gtrl_common", "envs", "gtrl_jax", RUNTIME_LAYER},
+    "eval": {"gtrl_common", "envs", "gtrl_jax", "train", RUNTIME_LAYER},
+    "cli": {"gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli", RUNTIME_LAYER},
 }
 # What a robot copies: numpy + the standard library, and each other.
 RUNTIME = {".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
@@ -52,6 +55,8 @@ def _imports(path, ours=None):
 
 
 def _layer(module: str) -> str:
+    if module == RUNTIME_LAYER or module.startswith(RUNTIME_LAYER + "."):
+        return RUNTIME_LAYER
     return module.split(".")[0]
 
 

@@ -44,7 +44,7 @@ def _export(tmp_path, cfg, name, noise=0.3):
 
     params = jax.tree_util.tree_map_with_path(lambda p, x: fill(p, x).astype(np.float32), shapes)
     path = tmp_path / f"{name}.npz"
-    export_policy(params, cfg.model, path, cfg.camera, source="test")
+    export_policy(params, cfg.model, path, cfg.env_config, source="test")
     return path
 
 

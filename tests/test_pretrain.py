@@ -11,8 +11,8 @@ import pytest
 from eval.evaluate import evaluate_imitation
 from gtrl_common import dataclass_flags
 from gtrl_common.errors import GTRLError
-from test_demos import tiny_demos_dir
-from train import demos as demos_io
+from test_demonstrations import tiny_demos_dir
+from train import demonstrations
 from train import policies
 from train import pretrain as pt
 from train import train_config as tc
@@ -31,7 +31,7 @@ def tiny_model(kind):
 
 @pytest.fixture(scope="module")
 def demos():
-    return demos_io.load(tiny_demos_dir())
+    return demonstrations.load(tiny_demos_dir())
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_pretrained_beats_untrained_and_keeps_best(got_run, demos):
     assert (out / "loss.png").stat().st_size > 0
     # the saved policy IS the best-validation model: recompute its validation RMSE
     policy, params, cfg, meta = policies.load_imitation_policy(out)
-    _, val_idx = demos_io.split_episodes(demos, FAST.val_fraction, FAST.seed)
+    _, val_idx = demonstrations.split_episodes(demos, FAST.val_fraction, FAST.seed)
     obs = {"image": demos.stacks(val_idx, meta["frames"]), "goal": demos.goal[val_idx]}
     pred = np.asarray(policy.deterministic_action(params, obs))
     rmse = float(np.sqrt(np.mean((pred - demos.action[val_idx]) ** 2)))
@@ -62,11 +62,11 @@ def test_train_init_loads_the_saved_weights(got_run):
     out, _ = got_run
     from gtrl_jax.networks import make_networks
 
-    demos = demos_io.load(tiny_demos_dir())
-    camera = pt.env_config_of(demos)
+    demos = demonstrations.load(tiny_demos_dir())
+    env_config = pt.env_config_of(demos)
     nets = make_networks(SMOKE_MODEL, pt.image_shape_of(demos))
     template = jax.eval_shape(nets.init, jax.random.PRNGKey(0))
-    loaded = policies.load_pretrained(out / "policy.npz", SMOKE_MODEL, camera, template)
+    loaded = policies.load_pretrained(out / "policy.npz", SMOKE_MODEL, env_config, template)
     saved = dict(np.load(out / "policy.npz"))
     fresh = nets.init(jax.random.PRNGKey(0))
     flat = jax.tree_util.tree_flatten_with_path(loaded)[0]
@@ -77,7 +77,7 @@ def test_train_init_loads_the_saved_weights(got_run):
     assert not np.allclose(loaded["actor"]["mean"]["kernel"], fresh["actor"]["mean"]["kernel"])
     with pytest.raises(GTRLError, match="another model or camera"):
         other = dataclass_flags.replace(SMOKE_MODEL, dim=16)
-        policies.load_pretrained(out / "policy.npz", other, camera, jax.eval_shape(
+        policies.load_pretrained(out / "policy.npz", other, env_config, jax.eval_shape(
             make_networks(other, nets.image_shape).init, jax.random.PRNGKey(0)))
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gtrl_jax.runtime import inference, policy_file
-from train import demos
+from train import demonstrations
 from gtrl_jax.export import export_policy
 from gtrl_jax.runtime.robot import RobotLoop
 from test_export import random_obs, tiny
@@ -21,7 +21,7 @@ CFG, NETS = tiny("got")
 def export(tmp_path_factory):
     params = NETS.init(jax.random.PRNGKey(0))
     path = tmp_path_factory.mktemp("safety") / "policy.npz"
-    export_policy(params, CFG.model, path, CFG.camera)
+    export_policy(params, CFG.model, path, CFG.env_config)
     return path
 
 
@@ -197,10 +197,11 @@ def test_outputs_get_the_umask_mode(export, tmp_path):
     old = os.umask(0o022)
     try:
         path = tmp_path / "p.npz"
-        export_policy(NETS.init(jax.random.PRNGKey(1)), CFG.model, path, CFG.camera)
+        export_policy(NETS.init(jax.random.PRNGKey(1)), CFG.model, path, CFG.env_config)
         assert stat.S_IMODE(path.stat().st_mode) == 0o644
-        folder = demos.save(tmp_path / "d", np.zeros((3, 2, 2, 3), np.uint8), np.zeros((3, 2)),
-                            np.zeros((3, 2)), np.array([0, 3]), {"world": "x"})
+        folder = demonstrations.save(tmp_path / "d", np.zeros((3, 2, 2, 3), np.uint8),
+                                     np.zeros((3, 2)), np.zeros((3, 2)), np.array([0, 3]),
+                                     {"world": "x"})
         assert {stat.S_IMODE(p.stat().st_mode) for p in folder.iterdir()} == {0o644}
     finally:
         os.umask(old)

@@ -207,7 +207,7 @@ def test_demonstrations_are_collected_once_when_threads_ask_together(tmp_path, m
 
     from eval.study.core import Study
     from eval.study.scales import scale
-    from train import demos as demos_io
+    from train import demonstrations
 
     calls = []
 
@@ -220,9 +220,9 @@ def test_demonstrations_are_collected_once_when_threads_ask_together(tmp_path, m
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "manifest.json").write_text("{}")
 
-    monkeypatch.setattr(demos_io, "collect", collect)
-    monkeypatch.setattr(demos_io, "save", save)
-    monkeypatch.setattr(demos_io, "load", lambda folder: str(folder))
+    monkeypatch.setattr(demonstrations, "collect", collect)
+    monkeypatch.setattr(demonstrations, "save", save)
+    monkeypatch.setattr(demonstrations, "load", lambda folder: str(folder))
     monkeypatch.setattr("envs.expert.Expert", lambda env: None)
     study = Study(tmp_path / "s", scale("smoke"))
     study.open()

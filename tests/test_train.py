@@ -102,6 +102,9 @@ def test_run_folder_contents(smoke_run):
             assert np.isfinite(float(r[k]))
         rates = float(r["success_rate"]) + float(r["collision_rate"]) + float(r["timeout_rate"])
         assert rates == pytest.approx(1.0)
+        # metres driven per episode: each step moves the robot at most v_max * dt
+        step_m = SMOKE.env.v_max * SMOKE.env.dt
+        assert 0.0 < float(r["path_length"]) <= step_m * float(r["episode_length"]) + 1e-5
     assert (out / "learning_curve.png").stat().st_size > 1000
     assert any(p.name.startswith("events.out.tfevents") for p in (out / "tb").iterdir())
     # keep_checkpoints = 2 of the smoke preset, checkpoint every chunk
@@ -250,7 +253,7 @@ class _JittedPieces:
 
 def test_autoreset_final_obs_is_true_next_obs():
     from envs.nav_env import NavEnv
-    from envs.wrappers import autoreset_step
+    from envs.wrappers import autoreset_step, final_observation
     env = _JittedPieces(loop.get_program(SMOKE).env)
     state = NavEnv.reset(env, jax.random.PRNGKey(3))
     state = state.replace(info={**state.info, "steps": jnp.int32(SMOKE.env.max_steps - 1)})
@@ -258,7 +261,7 @@ def test_autoreset_final_obs_is_true_next_obs():
     ours, tr, final = autoreset_step(env, state, action)
     assert float(tr.truncation) == 1.0 and float(tr.done) == 1.0
     plain = NavEnv.step(env, state, action)      # no reset: the true next observation
-    jax.tree_util.tree_map(np.testing.assert_array_equal, loop.final_observation(env, final),
+    jax.tree_util.tree_map(np.testing.assert_array_equal, final_observation(env, final),
                            plain.obs)
     assert not np.array_equal(np.asarray(ours.obs["image"]), np.asarray(plain.obs["image"]))
 

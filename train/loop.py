@@ -38,7 +38,7 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from envs.wrappers import batched_autoreset_step
+from envs.wrappers import batched_autoreset_step, final_observation
 from gtrl_jax import replay as rb
 from gtrl_jax import sac
 from gtrl_jax.compile_options import fast_compile_options
@@ -65,13 +65,6 @@ class TrainState:
     stats: EpisodeStats
     key: jax.Array
     env_steps: jax.Array  # int32, env steps of this agent (all its envs)
-
-
-def final_observation(env, final):
-    """The observation the ended episode would have shown next (its true s_T)."""
-    base = env.unwrapped
-    return base.observe(final["key"], final["pose"], final["goal_xy"], final["data"],
-                        final["prev_image"], look=final["dr"], peds=final["peds"])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -133,8 +126,8 @@ class Program:
                 lambda pre, own: jnp.where(use_init, pre, own), init_params,
                 {k: params[k] for k in init_params})}
         env_state = self._reset_one(key) if env_state is None else env_state
-        replay = rb.init(c.buffer_size, c.num_envs, (e.image_height, e.image_width, e.channels),
-                         m.goal_dim, m.action_dim, stack=e.frames)
+        replay = rb.init(c.buffer_size, c.num_envs, e.frame_shape, m.goal_dim, m.action_dim,
+                         stack=e.frames)
         zeros = jnp.zeros((c.num_envs,), jnp.float32)
         return TrainState(agent=sac.init_state(params, self.hyper, init_alpha), env_state=env_state,
                           replay=replay,

@@ -40,11 +40,11 @@ def _read(path, formats=(policy_file.FORMAT,)):
     return meta, arrays
 
 
-def load_pretrained(path, model_cfg, camera, template: dict) -> dict:
+def load_pretrained(path, model_cfg, env_config, template: dict) -> dict:
     """{"encoder", "actor"} params from a policy file, checked against a run's model config and
-    its env's camera (`camera`: the EnvConfig); `template` (e.g. jax.eval_shape(nets.init, key))
-    gives the expected structure and shapes. NaN weights are refused here, before training
-    could blame its learning rates."""
+    the image geometry of its EnvConfig `env_config` (None: the file's own, nothing to check);
+    `template` (e.g. jax.eval_shape(nets.init, key)) gives the expected structure and shapes.
+    NaN weights are refused here, before training could blame its learning rates."""
     path = os.fspath(path)
     meta, arrays = _read(path)
     saved = policy_file.model_fields(meta)
@@ -52,8 +52,9 @@ def load_pretrained(path, model_cfg, camera, template: dict) -> dict:
     diffs = [f"{k}: file {saved.get(k, defaults[k])!r} vs run {v!r}"
              for k, v in dataclasses.asdict(model_cfg).items()
              if k not in CRITIC_ONLY_FIELDS and _norm(saved.get(k, defaults[k])) != _norm(v)]
-    diffs += [f"env.{k}: file {meta.get(k)!r} vs run {getattr(camera, k)!r}"
-              for k in policy_file.IMAGE_FIELDS if meta.get(k) != getattr(camera, k)]
+    if env_config is not None:
+        diffs += [f"env.{k}: file {meta.get(k)!r} vs run {getattr(env_config, k)!r}"
+                  for k in policy_file.IMAGE_FIELDS if meta.get(k) != getattr(env_config, k)]
     if diffs:
         raise GTRLError(f"pre-trained file {path!r} was trained with another model or camera "
                         f"({'; '.join(diffs[:4])}); use the same model and env settings")
@@ -117,13 +118,8 @@ def jax_policy(run_dir, chunk: int | None = None, agent: int = 0):
     from gtrl_jax.export import JaxPolicy
 
     params, cfg, _ = load_agent(run_dir, chunk, agent)
-    return JaxPolicy(params, cfg.model, image_shape_of(cfg.env), v_max=cfg.env.v_max,
+    return JaxPolicy(params, cfg.model, cfg.env.image_shape, v_max=cfg.env.v_max,
                      omega_max=cfg.env.omega_max)
-
-
-def image_shape_of(env_cfg) -> tuple[int, int, int]:
-    """(H, W, C·K) of an EnvConfig's observations: what the networks are built for."""
-    return env_cfg.image_height, env_cfg.image_width, env_cfg.channels * env_cfg.frames
 
 
 def load_imitation_policy(path):
@@ -150,15 +146,5 @@ def load_imitation_policy(path):
     model_cfg = ModelConfig(**policy_file.model_fields(meta))
     nets = make_networks(model_cfg, shape)
     template = jax.eval_shape(nets.init, jax.random.PRNGKey(0))
-    camera = _Camera(**{k: meta[k] for k in policy_file.IMAGE_FIELDS})
-    params = load_pretrained(path, model_cfg, camera, template)
+    params = load_pretrained(path, model_cfg, None, template)   # built for the file's geometry
     return nets, jax.tree_util.tree_map(jnp.asarray, params), model_cfg, meta
-
-
-@dataclasses.dataclass(frozen=True)
-class _Camera:
-    """The image geometry of a policy file, in EnvConfig's field names."""
-    image_height: int
-    image_width: int
-    channels: int
-    frames: int

@@ -5,7 +5,7 @@
 Loss: RMSE between tanh(mean) and the expert action (the reference code's criterion), Adam with
 global-norm gradient clipping, minibatches drawn without replacement each epoch (the last
 partial batch is dropped; shuffling changes it every epoch). The split is 80/20 by EPISODE
-(train.demos.split_episodes). Epoch 0 is the untrained model's validation loss; training
+(train.demonstrations.split_episodes). Epoch 0 is the untrained model's validation loss; training
 stops at `epochs` or after `patience` epochs without a better validation loss, and the
 best-validation parameters are kept. Frames live on the device once; stacks are rebuilt per
 batch on the device (one gather), so memory is the dataset's frames, not its stacks.
@@ -30,6 +30,7 @@ from gtrl_common.errors import check
 from gtrl_common.errors import GTRLError
 from gtrl_common.folders import check_new_folder
 from gtrl_jax.model_config import ModelConfig
+from gtrl_jax.runtime import frame_stack
 
 KINDS = ("got", "vit", "convnet", "cil")
 
@@ -85,8 +86,7 @@ def model_for_demos(demos, kind: str, model_overrides: dict | None = None) -> Mo
 
 def image_shape_of(demos) -> tuple[int, int, int]:
     """(H, W, C·K) of the observation stacks of a dataset: its frames with the env's stack."""
-    h, w, c = demos.frames.shape[1:]
-    return int(h), int(w), int(c) * env_config_of(demos).frames
+    return frame_stack.stack_shape(demos.frames.shape[1:], env_config_of(demos).frames)
 
 
 def env_config_of(demos):
@@ -115,9 +115,7 @@ def _batch_obs(frames, stack_idx, goal, idx):
     """On-device observation dict of steps idx: stacks rebuilt from per-step frames."""
     import jax.numpy as jnp
 
-    f = frames[stack_idx[idx]]                       # (B, K, H, W, C), oldest first
-    b, k, h, w, c = f.shape
-    image = jnp.moveaxis(f, 1, 3).reshape(b, h, w, k * c)   # newest frame in the last C channels
+    image = frame_stack.from_frames(frames[stack_idx[idx]], jnp)   # frames (B, K, H, W, C)
     return {"image": image, "goal": goal[idx]}
 
 
@@ -129,14 +127,14 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     import optax
 
     from gtrl_jax.networks import jit_once
-    from train import demos as demos_io
+    from train import demonstrations
 
     if kind not in KINDS:
         raise GTRLError(f"the policy kind must be one of {list(KINDS)}, got {kind!r}")
     out = pathlib.Path(out_dir)
     check_new_folder(out, f"output folder {out}")
     env_cfg = env_config_of(demos)
-    train_idx, val_idx = demos_io.split_episodes(demos, cfg.val_fraction, cfg.seed)
+    train_idx, val_idx = demonstrations.split_episodes(demos, cfg.val_fraction, cfg.seed)
     bs = min(cfg.batch_size, len(train_idx))
     policy, groups = make_policy(kind, model_cfg, image_shape_of(demos))
     key_init, key_shuffle = jax.random.split(jax.random.PRNGKey(cfg.seed))

@@ -173,9 +173,9 @@ class TrainConfig:
 
     @property
     def image_shape(self) -> tuple[int, int, int]:
-        """(H, W, C·K) of the env's observation images: what the networks are built for."""
-        e = self.env
-        return e.image_height, e.image_width, e.channels * e.frames
+        """(H, W, C·K) of the env's observation images: what the networks are built for
+        (`EnvConfig.image_shape`)."""
+        return self.env.image_shape
 
     @property
     def resolved_target_entropy(self) -> float:

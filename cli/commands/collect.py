@@ -7,7 +7,7 @@
 Episodes run `--batch` at a time (vmapped, one jit) with the privileged expert of envs/expert.py;
 only successful episodes are kept (unless --keep-failed) until --episodes are stored. Each step
 stores the newest frame, the goal state of the same observation and the expert's clean action
-(see train/demos.py for the folder layout).
+(see train/demonstrations.py for the folder layout).
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def run(args) -> int:
     from envs.env_config import EnvConfig
     from envs.expert import Expert, ExpertConfig
     from envs.nav_env import make_env
-    from train import demos
+    from train import demonstrations
 
     import pathlib
     from gtrl_common.folders import check_new_folder
@@ -56,14 +56,14 @@ def run(args) -> int:
     env = make_env(args.world, env_cfg)
     expert = Expert(env, expert_cfg)
     t0 = time.perf_counter()
-    frames, goal, action, start, stats = demos.collect(env, expert, args.world, args.episodes,
-                                                       args.seed, args.noise, args.batch,
-                                                       args.keep_failed)
+    frames, goal, action, start, stats = demonstrations.collect(
+        env, expert, args.world, args.episodes, args.seed, args.noise, args.batch,
+        args.keep_failed)
     manifest = {"world": args.world, "seed": args.seed, "count": args.episodes, "noise": args.noise,
                 "keep_failed": bool(args.keep_failed), "env": dataclasses.asdict(env_cfg),
                 "expert": dataclasses.asdict(expert_cfg), "collection": stats,
                 "seconds": round(time.perf_counter() - t0, 2)}
-    demos.save(out, frames, goal, action, start, manifest)
+    demonstrations.save(out, frames, goal, action, start, manifest)
     print(f"gtrl collect: {out}: {len(start) - 1} episodes, {len(frames)} steps "
           f"(expert success {stats['success']}/{stats['attempts']}) in {manifest['seconds']} s")
     return 0

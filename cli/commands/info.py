@@ -31,7 +31,8 @@ def run(args) -> int:
     if min(args.image_width, args.image_height, args.channels, args.frames) < 1:
         raise GTRLError("--image-width, --image-height, --channels and --frames must be >= 1")
     cfg = ModelConfig(encoder=args.model, **dataclass_flags.overrides(args, ModelConfig))
-    image_shape = (args.image_height, args.image_width, args.channels * args.frames)
+    image_shape = EnvConfig(image_width=args.image_width, image_height=args.image_height,
+                            channels=args.channels, frames=args.frames).image_shape
     report = complexity.model_complexity(cfg, image_shape)
     print(json.dumps(report, indent=2) if args.json else complexity.format_report(report))
     return 0

@@ -45,13 +45,13 @@ def run(args) -> int:
 
     from eval import protocol
     from eval.evaluate import evaluate_imitation
-    from train import demos as demos_io
+    from train import demonstrations
     from gtrl_common.errors import GTRLError
     from train import pretrain as pt
 
     if args.eval_episodes < 0 or args.eval_seeds < 1:
         raise GTRLError("--eval-episodes must be >= 0 and --eval-seeds >= 1")
-    demos = demos_io.load(args.demos)
+    demos = demonstrations.load(args.demos)
     cfg = pt.PretrainConfig(**dataclass_flags.overrides(args, pt.PretrainConfig))
     model_kw = dataclass_flags.overrides(args, ModelConfig, prefix="model.")
     if args.preset is not None:

@@ -2,7 +2,7 @@
 
 Layout of a study folder DIR:
     study.json            scale, world and the resolved settings (a re-run must match them)
-    demos/                expert demonstrations (train.demos)
+    demos/                expert demonstrations (train.demonstrations)
     pretrain/<name>/      imitation pre-training outputs (policy.npz / cil.npz)
     runs/<layout>/<name>/ training run folders (train.run; resumed when a study is re-run), one
                           per critic layout of the scale (StudyScale.layouts) and method;
@@ -134,20 +134,21 @@ class Study:
         training in threads ask for them at the same time)."""
         from envs import make_env
         from envs.expert import Expert
-        from train import demos as demos_io
+        from train import demonstrations
 
         folder = self.out / "demos"
         with _COLLECTING:
             if not (folder / "manifest.json").is_file():
                 cfg = self.base_config()
                 env = make_env(self.world, cfg.env)
-                frames, goal, action, start, stats = demos_io.collect(
+                frames, goal, action, start, stats = demonstrations.collect(
                     env, Expert(env), self.world, self.scale.demo_episodes, seed=0,
                     batch=min(100, self.scale.demo_episodes))
-                demos_io.save(folder, frames, goal, action, start,
-                              {"world": self.world, "seed": 0, "count": self.scale.demo_episodes,
-                               "env": dataclasses.asdict(cfg.env), "collection": stats})
-        return demos_io.load(folder)
+                demonstrations.save(folder, frames, goal, action, start,
+                                    {"world": self.world, "seed": 0,
+                                     "count": self.scale.demo_episodes,
+                                     "env": dataclasses.asdict(cfg.env), "collection": stats})
+        return demonstrations.load(folder)
 
     def pretrained(self, name: str, kind: str, model_cfg) -> pathlib.Path:
         """Imitation pre-training of `kind` (got/vit/convnet/cil) with `model_cfg`, once."""

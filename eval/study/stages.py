@@ -11,6 +11,7 @@ from eval.study import curves as curve_lib
 from eval.study.core import (LABELS, LAYOUT_LABELS, METHODS, Study, agents, read_json,
                              release_compiled, write_json)
 from eval.figures import boxplot
+from gtrl_jax.runtime import frame_stack
 
 # The paper's numbers, beside which the study reports its own.
 PAPER = {
@@ -425,7 +426,7 @@ def _attention_scenes(study: Study, env, nets, params, cfg, path) -> list[dict]:
         obs = jax.tree_util.tree_map(lambda x: x[None], state.obs)
         _, attn = encode(params, obs)
         attn = [np.asarray(a[0], np.float64) for a in attn]        # blocks x (heads, T, T)
-        frame = np.asarray(state.obs["image"][..., -cfg.env.channels:])
+        frame = np.asarray(frame_stack.newest(state.obs["image"], cfg.env.channels))
         frame = np.repeat(frame, 3, -1) if frame.shape[-1] == 1 else frame
         goal = np.asarray(state.obs["goal"])
         readout = att.readout_attention(attn[-1]).mean(0)

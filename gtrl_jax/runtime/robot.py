@@ -3,7 +3,8 @@
 - `goal_state(pose, goal_xy, lam)`: the paper's goal state (eqs. 16–18), the numpy twin of the env's.
 - `resize_frame(frame, height, width)`: area/bilinear resize of a camera frame to the policy's size.
 - `FrameStacker`: keeps the K most recent frames, newest in the last channels; the first frame
-  after `reset()` is repeated K times, exactly as the simulator does at episode start.
+  after `reset()` is repeated K times, exactly as the simulator does at episode start (both
+  stack through frame_stack.py).
 - `RobotLoop`: calls user callables at the policy's training rate (from its metadata), stops at
   each goal of a goal queue, checks every reading before it is used, and sends zero velocity
   when a reading is bad (malformed, non-finite, stale, from the future or older than the one
@@ -18,6 +19,11 @@ import time
 from typing import Callable
 
 import numpy as np
+
+try:  # inside the package; a robot may also copy the runtime's files side by side
+    from gtrl_jax.runtime import frame_stack
+except ImportError:  # pragma: no cover - the copied-files layout
+    import frame_stack
 
 
 def goal_state(pose, goal_xy, lam: float = 15.0) -> np.ndarray:
@@ -94,9 +100,9 @@ class FrameStacker:
         if self.channels == 1:
             frame = to_grey(frame)
         if self._stack is None:
-            self._stack = np.concatenate([frame] * self.frames, axis=-1)
+            self._stack = frame_stack.first_stack(frame, self.frames, np)
         else:
-            self._stack = np.concatenate([self._stack[..., self.channels:], frame], axis=-1)
+            self._stack = frame_stack.push(self._stack, frame, self.channels, np)
         return self._stack
 
     @property

@@ -11,8 +11,8 @@ A dataset is a folder:
 Storing frames once (not K-frame stacks) cuts the paper-sized set (17 k steps at 160x120 RGB,
 K = 4) from 4 GB to 1 GB. `stack_indices` rebuilds the observation's stack from the K newest
 frames, clamped at the episode's first frame — exactly the env's reset rule (first frame
-repeated). Every file is written to a temp name and renamed; the manifest goes last, so a
-folder with a manifest is complete.
+repeated; both through gtrl_jax/runtime/frame_stack.py). Every file is written to a temp name
+and renamed; the manifest goes last, so a folder with a manifest is complete.
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ import numpy as np
 from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
 from gtrl_common.folders import check_new_folder
+from gtrl_jax.runtime import frame_stack
 
 FORMAT = "gtrl-demos"
 FORMAT_VERSION = 1
@@ -55,14 +56,13 @@ class Demos:
 
     def stack_indices(self, frames: int) -> np.ndarray:
         """(N, frames) frame indices of each step's stack, oldest first, clamped at episode start."""
-        n = np.arange(self.steps)[:, None] + np.arange(-frames + 1, 1)[None, :]
-        return np.maximum(n, self.first_step()[:, None])
+        first = self.first_step()
+        return first[:, None] + frame_stack.history(np.arange(self.steps) - first, frames, np)
 
     def stacks(self, idx, frames: int) -> np.ndarray:
         """uint8 (len(idx), H, W, C*frames) image stacks of steps idx (newest frame last)."""
         sel = self.stack_indices(frames)[np.asarray(idx)]
-        f = self.frames[sel]                                  # (B, K, H, W, C)
-        return np.concatenate([f[:, k] for k in range(frames)], axis=-1)
+        return frame_stack.from_frames(self.frames[sel], np)   # frames (B, K, H, W, C)
 
 
 def _atomic_save(folder: pathlib.Path, name: str, write) -> None:

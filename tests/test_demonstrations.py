@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from train import demos
+from train import demonstrations
 from gtrl_common.errors import GTRLError
 from gtrl_jax.compile_options import fast_compile_options
 
@@ -24,7 +24,7 @@ def tiny_demos_dir() -> str:
     """A real 4-episode open_room dataset, collected once per test session (test_pretrain reuses it)."""
     from envs import make_env
     from envs.expert import Expert, ExpertConfig
-    from train.demos import collect
+    from train.demonstrations import collect
     from gtrl_jax.compile_options import fast_compile_options
 
     env = make_env("open_room", **SMALL_ENV)
@@ -32,8 +32,9 @@ def tiny_demos_dir() -> str:
                                                  "open_room", EPISODES, seed=SEED, batch=EPISODES,
                                                  keep_failed=True, jit_options=fast_compile_options(True))
     out = tempfile.mkdtemp(prefix="gtrl-demos-") + "/demos"
-    demos.save(out, frames, goal, action, start,
-               {"world": "open_room", "seed": SEED, "count": EPISODES, "env": dataclasses.asdict(env.config), "collection": stats})
+    demonstrations.save(out, frames, goal, action, start,
+                        {"world": "open_room", "seed": SEED, "count": EPISODES,
+                         "env": dataclasses.asdict(env.config), "collection": stats})
     return out
 
 
@@ -46,8 +47,8 @@ def synthetic(n_eps=3, length=5, h=4, w=5, c=3):
 
 def test_round_trip_and_stack_rule(tmp_path):
     frames, goal, action, start = synthetic()
-    demos.save(tmp_path / "d", frames, goal, action, start, {"world": "x"})
-    d = demos.load(tmp_path / "d")
+    demonstrations.save(tmp_path / "d", frames, goal, action, start, {"world": "x"})
+    d = demonstrations.load(tmp_path / "d")
     np.testing.assert_array_equal(d.frames, frames)
     np.testing.assert_array_equal(d.goal, goal)
     np.testing.assert_array_equal(d.action, action)
@@ -56,41 +57,41 @@ def test_round_trip_and_stack_rule(tmp_path):
     st = d.stacks([6, 9], frames=4)
     np.testing.assert_array_equal(st[0], np.concatenate([frames[5]] * 3 + [frames[6]], axis=-1))
     np.testing.assert_array_equal(st[1], np.concatenate([frames[k] for k in (6, 7, 8, 9)], axis=-1))
-    tr, va = demos.split_episodes(d, 0.34, seed=0)
+    tr, va = demonstrations.split_episodes(d, 0.34, seed=0)
     assert len(np.intersect1d(tr, va)) == 0 and len(tr) + len(va) == 15 and len(va) == 5
 
 
 def test_clear_errors(tmp_path):
     with pytest.raises(GTRLError, match="not a folder"):
-        demos.load(tmp_path / "missing")
+        demonstrations.load(tmp_path / "missing")
     (tmp_path / "empty").mkdir()
     with pytest.raises(GTRLError, match="manifest"):
-        demos.load(tmp_path / "empty")
+        demonstrations.load(tmp_path / "empty")
     frames, goal, action, start = synthetic()
     with pytest.raises(GTRLError, match="empty"):
-        demos.save(tmp_path / "e", frames[:0], goal[:0], action[:0], np.array([0]), {})
-    demos.save(tmp_path / "c", frames, goal, action, start, {"world": "x"})
+        demonstrations.save(tmp_path / "e", frames[:0], goal[:0], action[:0], np.array([0]), {})
+    demonstrations.save(tmp_path / "c", frames, goal, action, start, {"world": "x"})
     with pytest.raises(GTRLError, match="not empty"):
-        demos.save(tmp_path / "c", frames, goal, action, start, {})
+        demonstrations.save(tmp_path / "c", frames, goal, action, start, {})
     (tmp_path / "c" / "action.npy").write_bytes(b"garbage")
     with pytest.raises(GTRLError, match="corrupt"):
-        demos.load(tmp_path / "c")
+        demonstrations.load(tmp_path / "c")
     (tmp_path / "c" / "manifest.json").write_text("{nope")
     with pytest.raises(GTRLError, match="corrupt"):
-        demos.load(tmp_path / "c")
+        demonstrations.load(tmp_path / "c")
     with pytest.raises(GTRLError, match=r"\[-1, 1\]"):
-        demos.validate(frames, goal, action * 3, start)
+        demonstrations.validate(frames, goal, action * 3, start)
 
 
 @pytest.mark.slow
 def test_collected_steps_align_with_their_own_observation():
-    d = demos.load(tiny_demos_dir())
+    d = demonstrations.load(tiny_demos_dir())
     assert d.episodes == EPISODES and d.manifest["seed"] == SEED
     from envs import make_env
 
     env = make_env("open_room", **SMALL_ENV)
     reset, step = jax.jit(env.reset), jax.jit(env.step, **fast_compile_options(True))
-    # episode 0 of collect's first batch starts from this key (see train/demos.py: collect)
+    # episode 0 of collect's first batch starts from this key (see train/demonstrations.py: collect)
     key = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(SEED), 0), EPISODES)[0]
     state = reset(key)
     lo, hi = d.episode_start[0], d.episode_start[1]
