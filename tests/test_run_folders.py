@@ -1,5 +1,6 @@
 """Run folders survive what users do to them: a failed start, two processes, Ctrl-C/SIGTERM,
 flipped bytes in a checkpoint, a full disk; every failure is one line, never a traceback."""
+import csv
 import errno
 import json
 import os
@@ -333,9 +334,36 @@ def test_the_compile_line_says_how_long_the_first_chunk_took_last_time(tmp_path,
 def _fake_metrics(seeds=1):
     one = np.ones(seeds)
     return {"episodes": 2 * one, "return_sum": -10 * one, "success": one, "collision": one * 0,
-            "timeout": one, "length_sum": 40 * one, "env_steps": 100 * one,
+            "timeout": one, "length_sum": 40 * one, "path_sum": 12 * one, "env_steps": 100 * one,
             **{k: 0.5 * one for k in ("critic_loss", "actor_loss", "alpha_loss", "alpha", "q",
                                       "entropy")}}
+
+
+def test_path_length_is_logged_and_older_folders_go_on_under_the_new_header(tmp_path):
+    """path_length: metres driven per ended episode (path_sum / episodes), per seed and as the
+    seeds' mean; a folder logged before the column existed is rebuilt and continued with it."""
+    logger = run_log.RunLogger(tmp_path / "new", 300, 2, progress=False, tensorboard=False)
+    m = {**_fake_metrics(2), "episodes": np.array([2.0, 0.0]), "path_sum": np.array([7.0, 0.0])}
+    assert logger.log_chunk(0, m, 100, 100, 1.0)["path_length"] == 3.5    # seed 1 ended none
+    logger.close()
+    per_seed = run_log.read_csv(tmp_path / "new" / "metrics_per_seed.csv")
+    assert per_seed[0]["path_length"] == 3.5 and np.isnan(per_seed[1]["path_length"])
+    assert run_log.read_csv(tmp_path / "new" / "metrics.csv")[0]["path_length"] == 3.5
+
+    old = tmp_path / "old"                       # per-seed rows without the column, no metrics.csv
+    old.mkdir()
+    columns = [c for c in run_log.SEED_COLUMNS if c != "path_length"]
+    with (old / "metrics_per_seed.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, columns)
+        w.writeheader()
+        w.writerow({c: 1 for c in columns} | {"chunk": 0, "seed": 0})
+    logger = run_log.RunLogger(old, 300, 1, start_chunk=1, progress=False, tensorboard=False)
+    logger.log_chunk(1, _fake_metrics(), 100, 100, 1.0)
+    logger.close()
+    for name in ("metrics.csv", "metrics_per_seed.csv"):
+        rows = run_log.read_csv(old / name)
+        assert [r["chunk"] for r in rows] == [0, 1], name
+        assert np.isnan(rows[0]["path_length"]) and rows[1]["path_length"] == 6.0, name
 
 
 def test_the_progress_bar_starts_after_the_first_chunk(tmp_path, capsys):

@@ -2,7 +2,8 @@
 
 Files in RUN/:
 - metrics.csv: one row per chunk, means over seeds (and `_std` spreads) of env steps, episodes,
-  mean return, success / collision / time-out rates, losses, α, mean Q, steps/s.
+  mean return, success / collision / time-out rates, mean episode length (steps) and path
+  length (metres driven), losses, α, mean Q, steps/s.
 - metrics_per_seed.csv: the same per (chunk, seed), long format.
 - tb/: TensorBoard events (tensorboardX): seed means plus per-seed returns.
 - learning_curve.png: mean episode return and success rate vs env steps, mean ± std over seeds
@@ -31,11 +32,11 @@ from gtrl_common.errors import GTRLError
 LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss")
 COLUMNS = ("chunk", "env_steps", "episodes", "return", "return_std", "success_rate",
            "success_rate_std", "collision_rate", "timeout_rate", "episode_length",
-           "critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy",
+           "path_length", "critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy",
            "steps_per_s", "updates_per_s", "wall_s", "eval_success", "eval_success_std",
            "eval_return")
 SEED_COLUMNS = ("chunk", "seed", "env_steps", "episodes", "return", "success_rate",
-                "collision_rate", "timeout_rate", "episode_length", "critic_loss",
+                "collision_rate", "timeout_rate", "episode_length", "path_length", "critic_loss",
                 "actor_loss", "alpha_loss", "alpha", "q", "entropy", "eval_success",
                 "eval_return")
 EVAL_KEYS = ("eval_success", "eval_success_std", "eval_return")
@@ -82,12 +83,14 @@ def per_seed_rows(chunk: int, metrics: dict) -> list[dict]:
         rate = {k: np.where(episodes > 0, m[k] / episodes, np.nan)
                 for k in ("success", "collision", "timeout")}
         length = np.where(episodes > 0, m["length_sum"] / episodes, np.nan)
+        path = np.where(episodes > 0, m["path_sum"] / episodes, np.nan)
     rows = []
     for s in range(len(episodes)):
         rows.append({"chunk": chunk, "seed": s, "env_steps": int(m["env_steps"][s]),
                      "episodes": int(episodes[s]), "return": ret[s],
                      "success_rate": rate["success"][s], "collision_rate": rate["collision"][s],
                      "timeout_rate": rate["timeout"][s], "episode_length": length[s],
+                     "path_length": path[s],
                      **{k: m[k][s] for k in ("critic_loss", "actor_loss", "alpha_loss",
                                              "alpha", "q", "entropy")},
                      "eval_success": math.nan, "eval_return": math.nan})
@@ -160,8 +163,9 @@ def summary_row(rows: list[dict], steps_per_s: float, updates_per_s: float, wall
     out = {"chunk": rows[0]["chunk"], "env_steps": rows[0]["env_steps"],
            "episodes": int(sum(r["episodes"] for r in rows))}
     for key in ("return", "success_rate", "collision_rate", "timeout_rate", "episode_length",
-                "critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy"):
-        out[key] = _nanmean([r[key] for r in rows])
+                "path_length", "critic_loss", "actor_loss", "alpha_loss", "alpha", "q", "entropy"):
+        # (path_length: absent from the per-seed rows of runs logged before it was)
+        out[key] = _nanmean([r.get(key, math.nan) for r in rows])
     out["return_std"] = _nanstd([r["return"] for r in rows])
     out["success_rate_std"] = _nanstd([r["success_rate"] for r in rows])
     out.update(steps_per_s=steps_per_s, updates_per_s=updates_per_s, wall_s=wall_s)
