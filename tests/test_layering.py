@@ -5,7 +5,9 @@ needs numpy and the standard library only. Every import counts, also those insid
     gtrl_common  <-  gtrl_jax  <-  train
     gtrl_jax.runtime: numpy and the standard library only, and the encoder files it finds
         through the registry (gtrl_jax/encoders), whose module-level imports are numpy and the
-        standard library only (flax inside the functions that build the Flax side)
+        standard library only (flax inside the functions that build the Flax side); every
+        layer may import it (envs does: its frame stacks are the robot's,
+        gtrl_jax.runtime.frame_stack)
 """
 import ast
 import pathlib
@@ -15,14 +17,17 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli")
-# layer -> the layers it may import (besides itself)
+RUNTIME_LAYER = "gtrl_jax.runtime"
+# layer -> the layers it may import (besides itself); the runtime's imports of gtrl_jax are
+# its encoder files only (test_robot_runtime_is_numpy_and_stdlib_only)
 ALLOWED = {
+    RUNTIME_LAYER: {"gtrl_jax"},
     "gtrl_common": set(),
-    "envs": {"gtrl_common"},
-    "gtrl_jax": {"gtrl_common"},
-    "train": {"gtrl_common", "envs", "gtrl_jax"},
-    "eval": {"gtrl_common", "envs", "gtrl_jax", "train"},
-    "cli": {"gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli"},
+    "envs": {"gtrl_common", RUNTIME_LAYER},
+    "gtrl_jax": {"gtrl_common", RUNTIME_LAYER},
+    "train": {"gtrl_common", "envs", "gtrl_jax", RUNTIME_LAYER},
+    "eval": {"gtrl_common", "envs", "gtrl_jax", "train", RUNTIME_LAYER},
+    "cli": {"gtrl_common", "envs", "gtrl_jax", "train", "eval", "cli", RUNTIME_LAYER},
 }
 
 
@@ -74,6 +79,8 @@ def _imports(path, ours=None, module_level: bool = False):
 
 
 def _layer(module: str) -> str:
+    if module == RUNTIME_LAYER or module.startswith(RUNTIME_LAYER + "."):
+        return RUNTIME_LAYER
     return module.split(".")[0]
 
 

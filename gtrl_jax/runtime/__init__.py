@@ -5,6 +5,8 @@
     inference          the fast numpy forward pass (`load(path).act(...)`)
     reference_forward  the same function written plainly in float64, read top to bottom
     robot              the fail-safe control loop (stale or bad readings -> zero velocity)
+    frame_stack        the image observation's frame-stack rule, shared with the env, the
+                       replay and the demonstration datasets (imports nothing)
 
 The encoder of a policy file is found by its kind name in gtrl_jax/encoders' registry, whose
 files hold each encoder's metadata checks, folding and fast forward pass. Nothing here, and
