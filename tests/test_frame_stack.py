@@ -1,7 +1,7 @@
 """The frame-stack rule (gtrl_jax/runtime/frame_stack.py) shared by the env, the replay, the
 demonstration datasets and the robot: hand-worked stacks, numpy and jax.numpy alike, a stack
 grown frame by frame (env, robot) equal to one rebuilt from stored frames (replay, datasets),
-and the robot's files still importable when copied side by side."""
+and the robot's copy of the runtime still importable without jax."""
 import pathlib
 import shutil
 import subprocess
@@ -66,15 +66,24 @@ def test_env_config_shapes():
     assert EnvConfig().image_shape == (120, 160, 12)
 
 
-def test_robot_files_copied_side_by_side_still_stack(tmp_path):
-    for path in RUNTIME.glob("*.py"):
-        if path.name != "__init__.py":
-            shutil.copy(path, tmp_path / path.name)
-    # a robot has no gtrl_jax package (this venv's editable install would otherwise provide it)
-    code = ("import sys; sys.modules['gtrl_jax'] = None; "
-            "import numpy as np, robot; s = robot.FrameStacker(2, 2, 1, 2); "
-            "s.push(np.zeros((2, 2, 3), np.uint8)); "
-            "print(s.push(np.full((2, 2, 3), 9, np.uint8))[0, 0].tolist(), robot.frame_stack.__file__)")
+def test_robot_copy_of_the_runtime_still_stacks(tmp_path):
+    """What a robot copies (gtrl_jax/__init__.py, gtrl_jax/runtime/, gtrl_jax/encoders/), with
+    jax, flax and gtrl_common unimportable."""
+    package = RUNTIME.parent
+    (tmp_path / "gtrl_jax").mkdir()
+    shutil.copy(package / "__init__.py", tmp_path / "gtrl_jax" / "__init__.py")
+    for sub in ("runtime", "encoders"):
+        shutil.copytree(package / sub, tmp_path / "gtrl_jax" / sub,
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    code = ("import sys\n"
+            "for name in ('jax', 'flax', 'gtrl_common'):\n"
+            "    sys.modules[name] = None\n"
+            "import numpy as np\n"
+            "from gtrl_jax.runtime import robot\n"
+            "s = robot.FrameStacker(2, 2, 1, 2)\n"
+            "s.push(np.zeros((2, 2, 3), np.uint8))\n"
+            "print(s.push(np.full((2, 2, 3), 9, np.uint8))[0, 0].tolist(), robot.frame_stack.__file__)\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                          text=True, check=True).stdout.split()
-    assert out[:2] == ["[0,", "9]"] and out[2] == str(tmp_path / "frame_stack.py")
+    assert out[:2] == ["[0,", "9]"]
+    assert out[2] == str(tmp_path / "gtrl_jax" / "runtime" / "frame_stack.py")

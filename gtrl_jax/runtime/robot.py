@@ -20,10 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-try:  # inside the package; a robot may also copy the runtime's files side by side
-    from gtrl_jax.runtime import frame_stack
-except ImportError:  # pragma: no cover - the copied-files layout
-    import frame_stack
+from gtrl_jax.runtime import frame_stack
 
 
 def goal_state(pose, goal_xy, lam: float = 15.0) -> np.ndarray:
