@@ -8,7 +8,7 @@ of that preset's env. JAX's persistent compilation cache is switched off for the
 every number is a cold compile.
 
     python bench/compile_time.py --presets smoke demo paper --out bench/compile_time_cpu.json
-    python bench/compile_time.py --presets paper --seeds 5 --set two_encoder_passes=True
+    python bench/compile_time.py --presets paper --seeds 5 --set sac.two_encoder_passes=True
 """
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
                    choices=["closed_form", "mjx"])
     p.add_argument("--seeds", type=int, default=1, help="vmapped seeds of the chunk")
     p.add_argument("--set", nargs="*", default=[], metavar="[env.|model.]FIELD=VALUE",
-                   help="config overrides, e.g. two_encoder_passes=True model.dtype=bfloat16")
+                   help="config overrides, e.g. sac.two_encoder_passes=True model.dtype=bfloat16")
     p.add_argument("--out", default="bench/compile_time.json")
     args = p.parse_args(argv)
 

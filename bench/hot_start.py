@@ -85,16 +85,16 @@ def main(argv=None) -> int:
     settings = {
         "baseline": (False, {}),
         "logstd": (True, {}),
-        "delay": (True, {"actor_delay": args.delay}),
-        "alpha": (True, {"actor_delay": args.delay, "init_alpha": args.alpha}),
-        "bc": (True, {"actor_delay": args.delay, "init_alpha": args.alpha, "bc_weight": 0.4,
-                      "bc_decay": args.bc_decay}),
+        "delay": (True, {"sac.actor_delay": args.delay}),
+        "alpha": (True, {"sac.actor_delay": args.delay, "sac.init_alpha": args.alpha}),
+        "bc": (True, {"sac.actor_delay": args.delay, "sac.init_alpha": args.alpha,
+                      "sac.bc_weight": 0.4, "sac.bc_decay": args.bc_decay}),
         "default": (True, dict(HOT_START)),
     }
     for name in args.variants.split(","):
         fit, overrides = settings[name]
         run_dir = out / "runs" / name
-        cfg = dataclasses.replace(base, **overrides)
+        cfg = tc.build(base, overrides)
         if not (run_dir / "metrics.csv").is_file():
             train(cfg, run_dir, init_path=policies[fit], preset=args.preset)
         rows = read_csv(run_dir / "metrics.csv")

@@ -123,7 +123,8 @@ def profile(preset: str, seeds: int, updates: int, repeats: int, chunk: bool, tr
 
 
 def parse_overrides(items: list[str]) -> dict:
-    """['model.dtype=bfloat16', 'batch_size=64'] -> {'train': {...}, 'env': {...}, 'model': {...}}."""
+    """['model.dtype=bfloat16', 'batch_size=64', 'sac.tau=0.01'] -> {'train': {...}, 'env':
+    {...}, 'model': {...}} (a sac.* or other dotted training field stays dotted in 'train')."""
     import ast
     out = {"train": {}, "env": {}, "model": {}}
     for item in items:
@@ -132,8 +133,11 @@ def parse_overrides(items: list[str]) -> dict:
             value = ast.literal_eval(value)
         except (ValueError, SyntaxError):
             pass
-        group, _, field = name.rpartition(".")
-        out[group or "train"][field] = value
+        group, dot, field = name.partition(".")
+        if dot and group in ("env", "model"):
+            out[group][field] = value
+        else:
+            out["train"][name] = value
     return out
 
 

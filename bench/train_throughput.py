@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     p.add_argument("--base", default="paper",
                    help="preset the env/update phases start from (smoke: a quick CPU check)")
     p.add_argument("--set", nargs="*", default=[], metavar="[env.|model.]FIELD=VALUE",
-                   help="config overrides of every phase, e.g. two_encoder_passes=True "
+                   help="config overrides of every phase, e.g. sac.two_encoder_passes=True "
                         "model.dtype=bfloat16")
     p.add_argument("--out", default="bench/train_throughput.json")
     args = p.parse_args(argv)

@@ -56,6 +56,9 @@ def _did_you_mean(parser: argparse.ArgumentParser, message: str) -> str:
             grouped = flag.replace("--dr-", "--randomization.").replace(".dr-", ".randomization.")
             if grouped != flag and grouped in known:
                 return f"; did you mean {grouped}? (the dr-* flags are now randomization.*)"
+            # the flat SAC flags of TrainConfig (--actor-lr) became the sac group's
+            if "--sac." + flag[2:] in known:
+                return f"; did you mean --sac.{flag[2:]}? (the SAC flags are now sac.*)"
             close = difflib.get_close_matches(flag, known, n=1, cutoff=0.75)
             if close:
                 return f"; did you mean {close[0]}?"

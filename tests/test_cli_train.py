@@ -32,7 +32,8 @@ def test_unknown_flag_is_an_argparse_error(tmp_path):
 
 @pytest.mark.parametrize("flags,message", [
     (["--batch-size", "0"], "batch_size must be an integer >= 1"),
-    (["--gamma", "1.5"], "gamma must be in [0, 1)"),
+    (["--sac.gamma", "1.5"], "sac.gamma must be in [0, 1)"),
+    (["--actor-lr", "3e-4"], "did you mean --sac.actor-lr? (the SAC flags are now sac.*)"),
     (["--chunk-steps", "101"], "must be a multiple of num_envs"),
     (["--env.image-width", "18"], "not divisible by the patch grid"),
     (["--env.channels", "2"], "channels must be 1 (grey) or 3 (RGB)"),
@@ -41,7 +42,8 @@ def test_unknown_flag_is_an_argparse_error(tmp_path):
     (["--stop-after", "0"], "--stop-after must be >= 1"),
     (["--sweep", "actor_lr=1e-3,3e-4,1e-4", "--seeds", "2"], "seeds (2) must be a multiple"),
     (["--sweep", "lr=1e-3"], "NAME one of ['actor_lr'"),
-    (["--sweep", "tau=0.01,0.02", "--tau", "0.05"], "--tau and --sweep tau=... both set tau"),
+    (["--sweep", "tau=0.01,0.02", "--sac.tau", "0.05"],
+     "--sac.tau and --sweep tau=... both set sac.tau"),
 ])
 def test_bad_overrides_give_clear_errors(flags, message, tmp_path, capsys):
     try:
@@ -94,10 +96,11 @@ def test_presets_are_valid_and_paper_matches_reference():
     assert crowd.env.pedestrians == 8 and crowd.world == "lab"
     assert dataclasses.replace(crowd.env, pedestrians=0) == tc.preset("paper").env   # else the paper's
     p = tc.preset("paper")
-    assert (p.num_envs, p.batch_size, p.buffer_size, p.actor_lr, p.critic_lr, p.alpha_lr,
-            p.gamma, p.tau, p.updates_per_step, p.total_steps, p.init_alpha) == \
+    s = p.sac
+    assert (p.num_envs, p.batch_size, p.buffer_size, s.actor_lr, s.critic_lr, s.alpha_lr,
+            s.gamma, s.tau, p.updates_per_step, p.total_steps, s.init_alpha) == \
            (1, 32, 20_000, 1e-3, 1e-3, 1e-4, 0.999, 0.005, 1, 100_000, 1.0)
-    assert p.resolved_target_entropy == -2.0 and p.env.max_steps == 200
+    assert s.target_entropy is None and p.model.action_dim == 2 and p.env.max_steps == 200
     assert (p.env.image_width, p.env.image_height, p.model.encoder) == (160, 120, "got")
     for name, cfg in tc.PRESETS.items():
         assert tc.from_dict(cfg.to_dict()) == cfg, name
@@ -175,9 +178,9 @@ def test_print_config_of_a_preset_and_the_hot_start_defaults(tmp_path, capsys):
     init = tmp_path / "policy.npz"
     init.write_bytes(b"x")
     cfg = _printed_config(["--preset", "smoke", "--out", str(tmp_path / "b"), "--init", str(init),
-                           "--init-alpha", "0.5"], capsys)
-    assert cfg["init_alpha"] == 0.5                             # a flag wins over the default
-    assert cfg["actor_delay"] == tc.HOT_START["actor_delay"]    # the hot start's default
+                           "--sac.init-alpha", "0.5"], capsys)
+    assert cfg["sac"]["init_alpha"] == 0.5                          # a flag wins over the default
+    assert cfg["sac"]["actor_delay"] == tc.HOT_START["sac.actor_delay"]   # the hot start's
     text = cli.build_parser()._subparsers._group_actions[0].choices["pretrain"].format_help()
     assert "--preset" in text
 
@@ -190,6 +193,22 @@ def test_pretrain_preset_takes_that_presets_model(tmp_path, capsys):
                      "--out", str(out)]) == 0
     meta = json.loads(__import__("numpy").load(out / "policy.npz")["__meta__"].tobytes())
     assert meta["model"]["dim"] == tc.preset("smoke").model.dim
+
+
+def test_config_file_with_the_flat_sac_fields_of_older_versions(tmp_path, capsys):
+    """A config file (or config.json) from before the sac group: its top-level actor_lr etc.
+    load into TrainConfig.sac, and count as set for --init's hot-start defaults."""
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps({"seeds": 2, "actor_lr": 3e-4, "actor_delay": 7}))
+    init = tmp_path / "policy.npz"
+    init.write_bytes(b"x")
+    cfg = _printed_config(["--config", str(path), "--out", str(tmp_path / "a"),
+                           "--init", str(init)], capsys)
+    default = json.loads(json.dumps(tc.TrainConfig().to_dict()))
+    hot = {k.removeprefix("sac."): v for k, v in tc.HOT_START.items() if k.startswith("sac.")}
+    assert hot["actor_delay"] != 7
+    assert cfg == {**default, "seeds": 2,
+                   "sac": {**default["sac"], **hot, "actor_lr": 3e-4, "actor_delay": 7}}
 
 
 def test_config_file_from_print_config_with_flags_over_it(tmp_path, capsys):
@@ -217,7 +236,9 @@ def test_config_file_from_print_config_with_flags_over_it(tmp_path, capsys):
     ('{"seedz": 2}', [], "unknown field(s) ['seedz']"),
     ('{"env": {"image_widht": 16}}', [], "unknown env field(s) ['image_widht']"),
     ('{"env": 3}', [], "'env' must be an object"),
-    ('{"gamma": 2}', [], "gamma must be in [0, 1)"),
+    ('{"gamma": 2}', [], "sac.gamma must be in [0, 1)"),       # a flat SAC field of old
+    ('{"sac": {"gama": 0.9}}', [], "unknown sac field(s) ['gama']"),
+    ('{"sac": 0.9}', [], "'sac' must be an object"),
     ('{"eval_every": 0, "stop_at_success": 0.5}', [], "stop_at_success needs evaluations"),
     ('{}', ["--preset", "smoke"], "not with --preset"),
     ('{}', ["--resume"], "not with --resume"),

@@ -130,7 +130,7 @@ def test_a_sweep_runs_each_combination_as_the_run_of_its_values(smoke_run, tmp_p
     serves both sweeps (their values are arguments)."""
     from gtrl_jax import sac
     assert tc.SWEEPABLE == tuple(f.name for f in dataclasses.fields(sac.Rates))
-    lr = SMOKE.actor_lr
+    lr = SMOKE.sac.actor_lr
     sweep = tc.build(SMOKE, {"sweep": (f"actor_lr={lr:g},{lr / 4:g}",)})
     assert [a["actor_lr"] for a in sweep.agent_rates()] == [lr, lr / 4]
     summary = train(sweep, tmp_path / "sweep", preset="smoke")
@@ -187,14 +187,15 @@ def test_no_retrace_after_first_chunk(smoke_run, tmp_path):
     assert loop.TRACES["chunk"] == before
     # nor does a hot start of the same shapes (GTRL beside GoT-SAC): its numbers are arguments
     hot = tc.hot_start(SMOKE, {})
-    assert hot.actor_delay > 0 and hot.init_alpha != SMOKE.init_alpha
+    assert hot.sac.actor_delay > 0 and hot.sac.init_alpha != SMOKE.sac.init_alpha
     assert loop.get_program(hot).compiled is loop.get_program(SMOKE).compiled
     train(hot, tmp_path / "hot", preset="smoke")
     assert loop.TRACES["chunk"] == before
     # ... and they reached the program: alpha starts at init_alpha and stays during actor_delay
     first = _rows(tmp_path / "hot" / "metrics.csv")[0]
-    assert float(first["alpha"]) == pytest.approx(hot.init_alpha, rel=1e-6)
-    assert float(_rows(smoke_run["dir"] / "metrics.csv")[0]["alpha"]) != pytest.approx(hot.init_alpha)
+    assert float(first["alpha"]) == pytest.approx(hot.sac.init_alpha, rel=1e-6)
+    assert float(_rows(smoke_run["dir"] / "metrics.csv")[0]["alpha"]) != pytest.approx(
+        hot.sac.init_alpha)
 
 
 def test_resume_equals_uninterrupted(smoke_run, tmp_path):
@@ -302,14 +303,17 @@ def test_corrupt_mismatched_and_partial_checkpoints(smoke_run, tmp_path):
         checkpoint.Checkpoints(run, read_only=True).restore(prog.abstract_state())
     # Resuming a finished-with-another-config folder through the CLI checks the config too.
     meta = checkpoint.Checkpoints(smoke_run["dir"], read_only=True).read_meta()
-    assert checkpoint.config_mismatch(meta["config"], tc.build(SMOKE, {"gamma": 0.9}).to_dict())
+    assert checkpoint.config_mismatch(meta["config"], tc.build(SMOKE, {"sac.gamma": 0.9}).to_dict())
     # a checkpoint written before a TrainConfig field existed (sweep, say) resumes: the
     # missing field counts as its default, any real difference still shows
     from train.run import checkpoint_config_diffs
     older = {k: v for k, v in meta["config"].items() if k != "sweep"}
     assert checkpoint_config_diffs(older, SMOKE) == []
-    assert checkpoint_config_diffs(older, tc.build(SMOKE, {"gamma": 0.9})) == [
-        f"gamma: checkpoint {SMOKE.gamma!r} vs now 0.9"]
+    assert checkpoint_config_diffs(older, tc.build(SMOKE, {"sac.gamma": 0.9})) == [
+        f"sac.gamma: checkpoint {SMOKE.sac.gamma!r} vs now 0.9"]
+    # one written before the sac group (flat actor_lr etc.) too
+    flat = {k: v for k, v in meta["config"].items() if k != "sac"}
+    assert checkpoint_config_diffs({**flat, **meta["config"]["sac"]}, SMOKE) == []
 
 
 def test_init_from_pretrained_export(smoke_run, tmp_path):

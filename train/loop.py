@@ -11,7 +11,7 @@ inside the program; the seed `vmap` sits inside the scan, so the two `lax.cond`s
 iteration (final frames, updates) really skip work. `seeds = 5` trains 5 independent agents (own
 keys, params, envs and buffers) in one program. Python only logs and checkpoints between chunks;
 `get_program` compiles each configuration once per process and `TRACES` counts traces; the
-hot-start numbers (random_steps, init_alpha, actor_delay, bc_weight, bc_decay: `Program.schedule`)
+hot-start numbers (random_steps and the SAC fields marked RUN: `Program.schedule`)
 are arguments of the compiled programs, so a hot-started run (GTRL) and one from scratch
 (GoT-SAC) of the same shapes share them.
 
@@ -41,9 +41,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from envs.wrappers import batched_autoreset_step
 from gtrl_jax import replay as rb
 from gtrl_jax import sac
+from gtrl_jax import sac_config
 from gtrl_jax.compile_options import fast_compile_options
 from gtrl_common.errors import check
-from train.train_config import SWEEPABLE
 
 TRACES = {"chunk": 0}   # incremented each time the chunk program is traced (tests: no retrace)
 
@@ -92,23 +92,13 @@ class Program:
     def jit_options(self) -> dict:
         return fast_compile_options(self.cfg.fast_compile)
 
-    @property
-    def hyper(self) -> sac.SACHyper:
-        c = self.cfg
-        return sac.SACHyper(actor_lr=c.actor_lr, critic_lr=c.critic_lr, alpha_lr=c.alpha_lr,
-                            gamma=c.gamma, tau=c.tau, init_alpha=c.init_alpha,
-                            target_entropy=c.resolved_target_entropy,
-                            target_every=c.target_every, layout=c.model.critic_layout,
-                            actor_delay=c.actor_delay, two_passes=c.two_encoder_passes,
-                            bc_weight=c.bc_weight, bc_decay=c.bc_decay)
-
     def schedule(self) -> dict:
         """The hot-start numbers of this config as arrays: arguments of the init and chunk
         programs (program_key leaves them out), not constants compiled into them; with a
         sweep also every agent's learning rates, γ and τ (`rates`, sac.Rates of (seeds,))."""
         c = self.cfg
-        sched = {"random_steps": np.int32(c.random_steps), "init_alpha": np.float32(c.init_alpha),
-                 "hot": jax.tree_util.tree_map(np.asarray, sac.hot_start(self.hyper))}
+        sched = {"random_steps": np.int32(c.random_steps),
+                 "hot": jax.tree_util.tree_map(np.asarray, sac.hot_start(c.sac))}
         if c.sweep:   # per-agent rates (seeds,): vmapped like the agents
             per_agent = c.agent_rates()
             sched["rates"] = sac.Rates(**{k: np.asarray([a[k] for a in per_agent], np.float32)
@@ -136,7 +126,8 @@ class Program:
         replay = rb.init(c.buffer_size, c.num_envs, (e.image_height, e.image_width, e.channels),
                          m.goal_dim, m.action_dim, stack=e.frames)
         zeros = jnp.zeros((c.num_envs,), jnp.float32)
-        return TrainState(agent=sac.init_state(params, self.hyper, init_alpha), env_state=env_state,
+        return TrainState(agent=sac.init_state(params, c.sac, m.critic_layout, init_alpha),
+                          env_state=env_state,
                           replay=replay,
                           stats=EpisodeStats(ret=zeros, length=jnp.zeros((c.num_envs,), jnp.int32),
                                              path=zeros),
@@ -180,12 +171,13 @@ class Program:
         `hot`: the schedule's sac.HotStart (default: this config's, as constants); `rates`:
         this agent's sac.Rates (a sweep's), None for the config's as constants."""
         c = self.cfg
-        hot = sac.hot_start(self.hyper) if hot is None else hot
+        hot = sac.hot_start(c.sac) if hot is None else hot
 
         def one(agent, k):
             k_sample, k_sac = jax.random.split(k)
             batch = rb.sample(replay, k_sample, c.batch_size)
-            return sac.update(agent, batch, k_sac, self.nets, self.hyper, hot, rates)
+            return sac.update(agent, batch, k_sac, self.nets, c.sac, c.model.critic_layout, hot,
+                              rates)
 
         new, metrics = jax.lax.scan(one, agent, jax.random.split(key, c.updates_per_step))
         agent = jax.tree_util.tree_map(lambda n, o: jnp.where(allowed, n, o), new, agent)
@@ -276,7 +268,7 @@ class Program:
                                                      shapes[k]) for k in ("encoder", "actor")}
         env_state = self.compiled["reset"](keys)
         return self.compiled["init"](keys, init_params, np.bool_(use_init), env_state,
-                                     self.schedule()["init_alpha"])
+                                     self.schedule()["hot"].init_alpha)
 
     def abstract_state(self):
         """Shapes, dtypes and shardings of the state (for checkpoint restore)."""
@@ -336,12 +328,13 @@ def program_key(cfg) -> str:
     import json
     d = cfg.to_dict()
     for name in ("total_steps", "checkpoint_every", "keep_checkpoints", "progress", "seed",
-                 "random_steps", "init_alpha", "actor_delay", "bc_weight", "bc_decay",
-                 "eval_every", "eval_seeds", "eval_episodes", "stop_at_success"):
-        d.pop(name, None)      # seed feeds init's keys, the rest Program.schedule: arguments
-    if d.get("sweep"):   # with a sweep every agent's rates are arguments (sac.Rates)
-        for name in SWEEPABLE:
-            d.pop(name, None)
+                 "random_steps", "eval_every", "eval_seeds", "eval_episodes", "stop_at_success"):
+        d.pop(name, None)      # seed feeds init's keys, random_steps Program.schedule
+    # SAC fields marked RUN are always arguments (sac.HotStart); those marked AGENT are with a
+    # sweep (every agent's sac.Rates), else constants of the program
+    traced = sac_config.marked(sac_config.RUN) + (sac_config.marked(sac_config.AGENT)
+                                                  if d.get("sweep") else ())
+    d["sac"] = {k: v for k, v in d["sac"].items() if k not in traced}
     d["sweep"] = bool(d.get("sweep"))
     return json.dumps(d, sort_keys=True, default=str)
 

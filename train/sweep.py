@@ -3,8 +3,9 @@ on a Ray cluster (`gtrl sweep`).
 
 A *trial* is one `gtrl train` run folder, OUT/trials/<id>/: one compiled program on one device
 training `seeds` vmapped agents (agent i with seed + i), as `gtrl train` does. The grid gives
-each trial its world and its values of any config field (`actor_lr`, `batch_size`,
-`env.pedestrians`, `model.blocks`, `seed`, ...); trials that differ only in `seed` are the
+each trial its world and its values of any config field (`sac.actor_lr`, `batch_size`,
+`env.pedestrians`, `model.blocks`, `seed`, ...; a SAC field also by its older flat name,
+`actor_lr`); trials that differ only in `seed` are the
 repeats of one *combination*. Everything about the sweep lives in OUT/:
 
 - sweep.json: the spec (a resumed sweep must have the same one);
@@ -48,7 +49,7 @@ class SweepSpec:
     """Worlds, one set of trials each; empty = the preset's world."""
     grid: tuple[tuple[str, tuple], ...] = ()
     """(field, values) pairs: every combination is a trial; fields as `gtrl train` flags without
-    dashes (actor_lr, env.pedestrians, model.blocks, seed)."""
+    dashes (sac.actor_lr, env.pedestrians, model.blocks, seed)."""
     fixed: tuple[tuple[str, typing.Any], ...] = ()
     """(field, value) overrides shared by every trial (total_steps, env.image_width, ...)."""
 
@@ -121,7 +122,7 @@ def parse_grid(entries) -> dict[str, list]:
         name, eq, values = str(entry).partition("=")
         name = name.strip().replace("-", "_")
         if not eq or not name or not values:
-            raise GTRLError(f"--sweep {entry!r}: expected NAME=V1,V2,... (e.g. actor_lr=1e-3,3e-4 "
+            raise GTRLError(f"--sweep {entry!r}: expected NAME=V1,V2,... (e.g. sac.actor_lr=1e-3,3e-4 "
                             f"or env.pedestrians=0,8)")
         if name in grid:
             raise GTRLError(f"--sweep {entry!r}: {name} is swept twice")
@@ -161,20 +162,25 @@ def trial_config(spec: SweepSpec, trial: Trial):
     """The TrainConfig of a trial (GTRLError naming the trial if it is not a valid one)."""
     from envs.env_config import EnvConfig
     from gtrl_jax.model_config import ModelConfig
+    from gtrl_jax.sac_config import SACConfig
     from train import train_config as tc
 
-    parts = {"train": {}, "env": {}, "model": {}}
-    for name, value in (*spec.fixed, *trial.values):
+    parts = {"train": {}, "env": {}, "model": {}, "sac": {}}
+    values = tc.legacy_overrides(dict((*spec.fixed, *trial.values)))   # flat actor_lr: sac's
+    for name, value in values.items():
         group, dot, field = name.partition(".")
-        if dot and group in ("env", "model"):
+        if dot and group in ("env", "model", "sac"):
             parts[group][field] = value
         elif dot:
-            raise GTRLError(f"sweep: field {name!r}: only env.* and model.* fields are nested")
+            raise GTRLError(f"sweep: field {name!r}: only env.*, model.* and sac.* fields are "
+                            f"nested")
         else:
             parts["train"][name] = value
-    for group, cls in (("train", tc.TrainConfig), ("env", EnvConfig), ("model", ModelConfig)):
+    for group, cls in (("train", tc.TrainConfig), ("env", EnvConfig), ("model", ModelConfig),
+                       ("sac", SACConfig)):
         for field, value in parts[group].items():
             parts[group][field] = _typed(cls, field, value, group)
+    parts["train"].update({f"sac.{k}": v for k, v in parts.pop("sac").items()})
     if "seeds" in parts["train"] or "sweep" in parts["train"]:
         raise GTRLError("sweep: set the agents per trial with `seeds = N` at the top of the "
                         "spec (or --seeds), not as a field; the grid replaces --sweep")

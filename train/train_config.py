@@ -1,9 +1,11 @@
 """`TrainConfig` (frozen, validated) and the named presets `paper`, `fast`, `smoke`, `demo`.
 
-A TrainConfig nests the env's `EnvConfig` (field `env`) and the networks' `ModelConfig`
-(field `model`). On the command line every field is a flag: `--batch-size 64` for training
-fields, `--env.image-width 80` for env fields and `--model.blocks 4` for model fields, layered
-over a preset by `build`. The env owns the image geometry; the networks are built for the
+A TrainConfig nests the env's `EnvConfig` (field `env`), the networks' `ModelConfig` (field
+`model`) and the SAC update's `SACConfig` (field `sac`). On the command line every field is a
+flag: `--batch-size 64` for training fields, `--env.image-width 80` for env fields,
+`--model.blocks 4` for model fields and `--sac.actor-lr 3e-4` for SAC fields, layered over a
+preset by `build`. Configs written before the SAC fields were grouped (flat `actor_lr` etc.)
+still load: `legacy_overrides`. The env owns the image geometry; the networks are built for the
 env's observation shape.
 
 Imports no jax (the CLI builds every parser at start-up).
@@ -12,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import math
 import struct
 import typing
 
@@ -21,7 +22,9 @@ from gtrl_common.errors import check
 from gtrl_common.errors import GTRLError
 from envs.env_config import EnvConfig
 from envs.env_config import from_dict as env_from_dict
+from gtrl_jax import sac_config
 from gtrl_jax.model_config import ModelConfig
+from gtrl_jax.sac_config import SACConfig
 
 # ModelConfig fields of older run folders: the image geometry now lives in EnvConfig alone.
 _LEGACY_MODEL_FIELDS = ("image_height", "image_width", "channels", "frames")
@@ -55,30 +58,6 @@ class TrainConfig:
     """Transitions in the replay before the first gradient step (reference: from the first one)."""
     random_steps: int = 0
     """Env steps per agent with uniform random actions before the policy acts (reference: 0)."""
-    actor_lr: float = 1e-3
-    """Adam learning rate of the actor."""
-    critic_lr: float = 1e-3
-    """Adam learning rate of the critic (and of the encoder in the shared layout)."""
-    alpha_lr: float = 1e-4
-    """Adam learning rate of log alpha."""
-    gamma: float = 0.999
-    """Discount factor."""
-    tau: float = 0.005
-    """Polyak rate of the target critic."""
-    target_every: int = 1
-    """Gradient steps between target-critic updates."""
-    init_alpha: float = 1.0
-    """Initial entropy temperature alpha."""
-    target_entropy: typing.Optional[float] = None
-    """Entropy target of the temperature loss; None = -action_dim (-2)."""
-    actor_delay: int = 0
-    """SAC updates at the start that train only the critic (actor and alpha stay): a critic warm-up before a pre-trained actor follows it."""
-    bc_weight: float = 0.0
-    """Behaviour term of the actor loss, w * mean|Q| * ||tanh(mu) - a_replay||^2 (TD3+BC's, w = 1/2.5): keeps a hot-started actor near its data; 0 = plain SAC."""
-    bc_decay: int = 1
-    """SAC updates over which bc_weight fades linearly to 0 once the actor moves (after actor_delay)."""
-    two_encoder_passes: bool = False
-    """Shared critic layout: 2 encoder forward passes per SAC update instead of 4 (next action from the target encoder's latent; the actor loss reuses the critic's latent of s)."""
     checkpoint_every: int = 10
     """Chunks between checkpoints (the last chunk is always saved); 0 = only at the end."""
     keep_checkpoints: int = 3
@@ -96,7 +75,9 @@ class TrainConfig:
     stop_at_success: typing.Optional[float] = None
     """Stop the run (with a checkpoint) once an evaluation's success rate, mean over agents, reaches this; None = train to total_steps."""
     sweep: tuple[str, ...] = ()
-    """Hyper-parameters that differ between the agents of one vmapped program, NAME=V1,V2,... (NAME: actor_lr, critic_lr, alpha_lr, gamma, tau): the agents run every combination, agent i the (i mod combinations)-th; seeds must be a multiple of the combinations."""
+    """Hyper-parameters that differ between the agents of one vmapped program, NAME=V1,V2,... (NAME: a SAC field marked per-agent: actor_lr, critic_lr, alpha_lr, gamma, tau): the agents run every combination, agent i the (i mod combinations)-th; seeds must be a multiple of the combinations."""
+    sac: SACConfig = dataclasses.field(default_factory=SACConfig)
+    """SAC update fields (flags --sac.NAME)."""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     """Env fields (flags --env.NAME)."""
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
@@ -104,12 +85,11 @@ class TrainConfig:
 
     def __post_init__(self):
         for name in ("seeds", "num_envs", "total_steps", "chunk_steps", "buffer_size",
-                     "batch_size", "target_every", "keep_checkpoints", "bc_decay", "eval_seeds",
-                     "eval_episodes"):
+                     "batch_size", "keep_checkpoints", "eval_seeds", "eval_episodes"):
             value = getattr(self, name)
             check(_is_int(value) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         for name in ("updates_per_step", "learning_starts", "random_steps", "checkpoint_every",
-                     "seed", "actor_delay", "eval_every"):
+                     "seed", "eval_every"):
             value = getattr(self, name)
             check(_is_int(value) and value >= 0, f"{name} must be an integer >= 0, got {value!r}")
         check(self.chunk_steps % self.num_envs == 0,
@@ -118,16 +98,7 @@ class TrainConfig:
         check(self.buffer_size // self.num_envs >= self.env.frames + 2,
               f"buffer_size {self.buffer_size} is too small for {self.num_envs} envs "
               f"(each env's replay stream needs >= frames + 2 = {self.env.frames + 2} slots)")
-        check(isinstance(self.bc_weight, (int, float)) and math.isfinite(self.bc_weight)
-              and self.bc_weight >= 0, f"bc_weight must be a finite number >= 0, got {self.bc_weight!r}")
-        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
-            value = getattr(self, name)
-            check(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
-                  f"{name} must be a finite number > 0, got {value!r}")
-        check(0 <= self.gamma < 1, f"gamma must be in [0, 1), got {self.gamma!r}")
-        check(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau!r}")
-        check(self.target_entropy is None or math.isfinite(self.target_entropy),
-              f"target_entropy must be finite or None, got {self.target_entropy!r}")
+        check(isinstance(self.sac, SACConfig), f"sac must be a SACConfig, got {type(self.sac)}")
         target = self.stop_at_success
         check(target is None or (isinstance(target, (int, float)) and not isinstance(target, bool)
                                  and 0 < target <= 1),
@@ -140,7 +111,8 @@ class TrainConfig:
         for setting in settings:   # each combination must be a valid config of its own
             if setting:
                 try:
-                    dataclasses.replace(self, sweep=(), **setting)
+                    dataclasses.replace(self, sweep=(), sac=dataclasses.replace(self.sac,
+                                                                                **setting))
                 except GTRLError as e:
                     raise GTRLError(f"sweep combination {setting}: {e}") from None
         check(self.seeds % len(settings) == 0,
@@ -163,7 +135,7 @@ class TrainConfig:
     def agent_rates(self) -> list[dict]:
         """Per agent, the value of every SWEEPABLE field (its combination's, else the config's)."""
         settings = self.sweep_settings
-        return [{**{k: getattr(self, k) for k in SWEEPABLE}, **settings[i % len(settings)]}
+        return [{**{k: getattr(self.sac, k) for k in SWEEPABLE}, **settings[i % len(settings)]}
                 for i in range(self.seeds)]
 
     @property
@@ -177,17 +149,14 @@ class TrainConfig:
         e = self.env
         return e.image_height, e.image_width, e.channels * e.frames
 
-    @property
-    def resolved_target_entropy(self) -> float:
-        return -float(self.model.action_dim) if self.target_entropy is None else self.target_entropy
-
     def to_dict(self) -> dict:
         return dataclass_flags.to_dict(self)
 
 
 def describe(cfg: TrainConfig, width: int = 100) -> str:
-    """The resolved config in NAME=value lines: every training field, and the env. and model.
-    fields that differ from their defaults (the run folder's config.json holds them all)."""
+    """The resolved config in NAME=value lines: every training and sac. field, and the env.
+    and model. fields that differ from their defaults (the run folder's config.json holds them
+    all)."""
     import json
     import textwrap
 
@@ -197,7 +166,8 @@ def describe(cfg: TrainConfig, width: int = 100) -> str:
     d = cfg.to_dict()
     default = {"env": dataclass_flags.to_dict(EnvConfig()),
                "model": dataclass_flags.to_dict(ModelConfig())}
-    groups = [("", {k: v for k, v in d.items() if k not in default})]
+    sac = {f"sac.{k}": v for k, v in d.pop("sac").items()}
+    groups = [("", {**{k: v for k, v in d.items() if k not in default}, **sac})]
     groups += [(f"{part}.", {k: v for k, v in d[part].items() if text(v) != text(default[part][k])})
                for part in default]
     parts = []
@@ -210,9 +180,10 @@ def describe(cfg: TrainConfig, width: int = 100) -> str:
     return "\n".join(parts)
 
 
-# Fields a sweep may vary between the agents of one program: they reach it as per-agent arrays
-# (gtrl_jax.sac.Rates), not as constants, so they vmap like the seeds.
-SWEEPABLE = ("actor_lr", "critic_lr", "alpha_lr", "gamma", "tau")
+# Fields a sweep may vary between the agents of one program: the SACConfig fields marked AGENT,
+# which reach it as per-agent arrays (gtrl_jax.sac.Rates), not as constants, so they vmap like
+# the seeds. A sweep entry names one as NAME or sac.NAME.
+SWEEPABLE = sac_config.marked(sac_config.AGENT)
 
 
 def parse_sweep(entries) -> dict[str, tuple[float, ...]]:
@@ -220,7 +191,7 @@ def parse_sweep(entries) -> dict[str, tuple[float, ...]]:
     grid = {}
     for entry in entries:
         name, eq, values = str(entry).partition("=")
-        name = name.strip().replace("-", "_")
+        name = name.strip().replace("-", "_").removeprefix("sac.")
         if not eq or name not in SWEEPABLE:
             raise GTRLError(f"sweep entry {entry!r}: expected NAME=V1,V2,... with NAME one of "
                             f"{list(SWEEPABLE)}")
@@ -242,13 +213,30 @@ def parse_sweep(entries) -> dict[str, tuple[float, ...]]:
 # on its frozen features for a few hundred updates before the actor (and the shared encoder)
 # move; the entropy bonus starts small; a behaviour term keeps the actor near its data while it
 # starts to follow the critic, fading out over 500 updates.
-HOT_START = {"random_steps": 0, "actor_delay": 500, "init_alpha": 0.05, "bc_weight": 0.4,
-             "bc_decay": 500}
+HOT_START = {"random_steps": 0, "sac.actor_delay": 500, "sac.init_alpha": 0.05,
+             "sac.bc_weight": 0.4, "sac.bc_decay": 500}
 
 
-def hot_start(cfg: "TrainConfig", explicit: dict) -> "TrainConfig":
-    """cfg with HOT_START applied to the fields that `explicit` (the user's overrides) leaves."""
+def hot_start(cfg: "TrainConfig", explicit) -> "TrainConfig":
+    """cfg with HOT_START applied to the fields that `explicit` (the user's overrides, dotted
+    names as `dataclass_flags.overrides` gives them) leaves."""
+    explicit = legacy_overrides(dict.fromkeys(explicit))
     return dataclass_flags.replace(cfg, **{k: v for k, v in HOT_START.items() if k not in explicit})
+
+
+def field_value(cfg: "TrainConfig", name: str):
+    """The value of a training field by its dotted name (`batch_size`, `sac.actor_lr`)."""
+    value = cfg
+    for part in name.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def legacy_overrides(train: dict) -> dict:
+    """Training overrides by name with a flat SAC field of an older config (`actor_lr`, as
+    config.json, study folders and sweep specs wrote them before the group) renamed to its
+    `sac.actor_lr`; a `sac` dict of the fields stays as it is."""
+    return {(f"sac.{k}" if k in sac_config.FIELDS else k): v for k, v in train.items()}
 
 
 def _tupled(cls, values: dict) -> dict:
@@ -265,7 +253,7 @@ def _tupled(cls, values: dict) -> dict:
 def build(base: TrainConfig, train: dict | None = None, env: dict | None = None,
           model: dict | None = None) -> TrainConfig:
     """`base` with overrides of training, env and model fields (validated once, at the end)."""
-    train, env, model = dict(train or {}), dict(env or {}), dict(model or {})
+    train, env, model = legacy_overrides(train or {}), dict(env or {}), dict(model or {})
     for key in ("env", "model"):
         if key in train:
             raise GTRLError(f"set env/model fields through the env/model overrides, not the "
@@ -276,13 +264,16 @@ def build(base: TrainConfig, train: dict | None = None, env: dict | None = None,
 
 
 def from_dict(d: dict) -> TrainConfig:
-    """Inverse of `TrainConfig.to_dict` (the run folder's config.json)."""
+    """Inverse of `TrainConfig.to_dict` (the run folder's config.json), also of one written
+    with the flat SAC fields (actor_lr, ... at the top level) of older run folders."""
     d = dict(d)
     try:
         env = env_from_dict(d.pop("env", {}))   # also a flat dr_* one of older run folders
         model = {k: v for k, v in d.pop("model", {}).items() if k not in _LEGACY_MODEL_FIELDS}
         model = ModelConfig(**_tupled(ModelConfig, model))
-        return TrainConfig(env=env, model=model, **_tupled(TrainConfig, d))
+        flat = {k: d.pop(k) for k in list(d) if k in sac_config.FIELDS}
+        sac = SACConfig(**{**flat, **d.pop("sac", {})})
+        return TrainConfig(env=env, model=model, sac=sac, **_tupled(TrainConfig, d))
     except TypeError as e:
         raise GTRLError(f"config does not match this version of gtrl ({e}); start a new run "
                         f"folder") from None
@@ -305,8 +296,8 @@ def from_file(path) -> tuple[TrainConfig, set]:
     if not isinstance(d, dict):
         raise GTRLError(f"{where} must hold a JSON object (as --print-config writes it)")
     d.pop("_preset", None)                    # a run folder's config.json
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    for part, cls in (("env", EnvConfig), ("model", ModelConfig)):
+    known = {f.name for f in dataclasses.fields(TrainConfig)} | set(sac_config.FIELDS)
+    for part, cls in (("env", EnvConfig), ("model", ModelConfig), ("sac", SACConfig)):
         if not isinstance(d.get(part, {}), dict):
             raise GTRLError(f"{where}: {part!r} must be an object of {cls.__name__} fields")
         fields = {f.name for f in dataclasses.fields(cls)} | (
@@ -318,7 +309,8 @@ def from_file(path) -> tuple[TrainConfig, set]:
     if unknown:
         raise GTRLError(f"{where}: unknown field(s) {unknown}")
     try:
-        return from_dict(d), set(d) - {"env", "model"}
+        explicit = {f"sac.{k}" for k in d.get("sac", {})} | set(legacy_overrides(d))
+        return from_dict(d), explicit - {"env", "model", "sac"}
     except GTRLError as e:
         raise GTRLError(f"{where}: {e}") from None
 
@@ -355,7 +347,7 @@ def _presets() -> dict[str, TrainConfig]:
                              actor_hidden=(64, 64), critic_hidden=(64, 32)),
                         num_envs=16, total_steps=40_000, chunk_steps=2_048, buffer_size=20_000,
                         batch_size=128, updates_per_step=2, learning_starts=512,
-                        random_steps=1_024, gamma=0.99, checkpoint_every=5),
+                        random_steps=1_024, sac=SACConfig(gamma=0.99), checkpoint_every=5),
         # the paper's setting in the lab with 8 pedestrians walking it (envs/pedestrians.py)
         "lab-crowd": _preset("lab", dict(pedestrians=8), {}),
     }

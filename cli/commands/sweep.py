@@ -3,7 +3,7 @@ after another here or queued on a Ray cluster; resumable; one results table.
 
     gtrl sweep --out runs/lr --grid sweep.toml                         # trials one by one here
     gtrl sweep --out runs/lr --preset fast --seeds 4 --worlds lab,office \\
-        --sweep actor_lr=1e-3,3e-4 batch_size=128,256 --backend ray --ray-address auto
+        --sweep sac.actor_lr=1e-3,3e-4 batch_size=128,256 --backend ray --ray-address auto
     gtrl sweep --out runs/lr --resume [--backend ray]                  # finished trials stay
 
 A TOML grid file:
@@ -12,7 +12,7 @@ A TOML grid file:
     seeds = 2                     # agents per trial, vmapped in its one program
     worlds = ["open_room", "lab"]
     [grid]                        # every combination is a trial
-    actor_lr = [1e-3, 3e-4]
+    sac.actor_lr = [1e-3, 3e-4]       # a SAC field (its old flat name actor_lr also works)
     seed = [0, 10]                # repeats of a combination (summary.csv pools them)
     [fixed]                       # the same for every trial
     total_steps = 2000
@@ -47,7 +47,7 @@ def add_arguments(parser) -> None:
                         help="without --grid: worlds, one set of trials each")
     parser.add_argument("--sweep", nargs="+", default=None, metavar="NAME=V1,V2",
                         help="without --grid: grid fields (gtrl train's --sweep syntax, any "
-                             "config field: actor_lr=1e-3,3e-4 env.pedestrians=0,8 seed=0,10)")
+                             "config field: sac.actor_lr=1e-3,3e-4 env.pedestrians=0,8 seed=0,10)")
     parser.add_argument("--set", nargs="+", default=None, metavar="NAME=V",
                         help="without --grid: fields fixed for every trial (total_steps=2000)")
     parser.add_argument("--resume", action="store_true",

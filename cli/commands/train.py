@@ -1,7 +1,7 @@
 """`gtrl train`: train GoT-SAC agents (vmapped seeds) into a run folder, resumable.
 
     gtrl train --preset paper --out runs/paper --seeds 5
-    gtrl train --preset smoke --out /tmp/smoke --env.image-width 32 --model.blocks 2
+    gtrl train --preset smoke --out /tmp/smoke --env.image-width 32 --model.blocks 2 --sac.actor-lr 3e-4
     gtrl train --out runs/paper --resume [--total-steps 200000]
     gtrl train --preset paper --out runs/ft --init pretrained.npz   # DIL encoder + actor
     gtrl train --preset demo --out runs/dr --randomize --env.randomization.hue 0.15  # domain randomisation
@@ -91,10 +91,10 @@ def resolve(args):
         from envs.randomization import ranges
         env_kw = {**ranges(args.randomize), **env_kw}
     model_kw = dataclass_flags.overrides(args, ModelConfig, prefix="model.")
-    swept = sorted(set(tc.parse_sweep(train_kw.get("sweep", ()))) & set(train_kw))
+    swept = sorted(n for n in tc.parse_sweep(train_kw.get("sweep", ())) if f"sac.{n}" in train_kw)
     if swept:
-        raise GTRLError(f"--{swept[0].replace('_', '-')} and --sweep {swept[0]}=... both set "
-                        f"{swept[0]}: keep one (the sweep gives each agent its value)")
+        raise GTRLError(f"--sac.{swept[0].replace('_', '-')} and --sweep {swept[0]}=... both "
+                        f"set sac.{swept[0]}: keep one (the sweep gives each agent its value)")
     if out.is_dir() and not getattr(args, "print_config", False) and not _multi(args):
         # a folder in use: refused before anything is said (a multi-process job's processes
         # each take their own lock once jax.distributed knows their index: train.run.RunLock)
@@ -134,8 +134,9 @@ def resolve(args):
     cfg = tc.build(base, train_kw, env_kw, model_kw)
     if args.init is not None:
         hot = tc.hot_start(cfg, {**dict.fromkeys(in_file), **train_kw})
-        changed = [f"{k} {getattr(cfg, k)} -> {getattr(hot, k)}" for k in tc.HOT_START
-                   if getattr(cfg, k) != getattr(hot, k)]
+        value = tc.field_value
+        changed = [f"{k} {value(cfg, k)} -> {value(hot, k)}" for k in tc.HOT_START
+                   if value(cfg, k) != value(hot, k)]
         if changed and not getattr(args, "print_config", False):
             print(f"gtrl train: --init: hot start from the pre-trained policy: "
                   f"{', '.join(changed)} (set these flags to override)")

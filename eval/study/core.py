@@ -69,6 +69,9 @@ class Study:
                 if isinstance(saved["sizes"].get("env"), dict):   # flat dr_* of older folders
                     from envs.env_config import legacy_overrides
                     saved["sizes"]["env"] = legacy_overrides(saved["sizes"]["env"])
+                if isinstance(saved["sizes"].get("train"), dict):  # flat actor_lr etc. of older
+                    from train.train_config import legacy_overrides as train_legacy  # folders
+                    saved["sizes"]["train"] = train_legacy(saved["sizes"]["train"])
                 for settings in (saved, mine):  # how the runs are scheduled and described,
                     settings["sizes"].pop("parallel_methods", None)    # not what they are
                     settings["sizes"].pop("relaxed", None)

@@ -47,7 +47,7 @@ class StudyScale:
     env: dict = dataclasses.field(default_factory=dict)
     """EnvConfig overrides on top of the preset's (near goals at demo scale, ...)."""
     train: dict = dataclasses.field(default_factory=dict)
-    """TrainConfig overrides on top of the preset's (e.g. checkpoint_every)."""
+    """TrainConfig overrides on top of the preset's (e.g. checkpoint_every, sac.tau)."""
     model: dict = dataclasses.field(default_factory=dict)
     """ModelConfig overrides on top of the preset's (the methods' encoders are set per method)."""
     demo_episodes: int = 200
@@ -122,7 +122,7 @@ CPU_RELAXED = (
     "ConvNet 2 convs (8, 32), kernel 5, stride 3 (code: 16/64/256, k5 s2), sized to the "
     "transformers' parameter count; the separate critic uses the same ConvNet",
     "30,720 SAC updates (= env steps) per agent at batch 32, not 100 k",
-    "shared layout with 2 encoder passes per update (TrainConfig.two_encoder_passes: the "
+    "shared layout with 2 encoder passes per update (SACConfig.two_encoder_passes: the "
     "next action from the target encoder's latent of s', the actor loss on the critic's "
     "latent of s): 1.9x fewer CPU seconds per update than 4 passes",
     "goals 1-8 m with lambda = 10 m (code: >= 6 m, lambda = 15 m) and 150 steps per episode "
@@ -168,7 +168,7 @@ SCALES = {
         env=dict(image_width=64, image_height=48, channels=1, max_steps=150, lambda_goal=10.0,
                  goal_min_distance=1.0, goal_max_distance=8.0),
         train=dict(num_envs=8, updates_per_step=8, chunk_steps=1_024, checkpoint_every=2,
-                   keep_checkpoints=2, two_encoder_passes=True),
+                   keep_checkpoints=2, **{"sac.two_encoder_passes": True}),
         model=dict(grid=(8, 8), dim=16, blocks=2, heads=4, head_dim=4, mlp_dim=64,
                    goal_embed_dim=16, conv_channels=(8, 32), conv_kernel=5, conv_stride=3),
         layouts=("shared", "separate"), method_seeds={"convnet_sac": 2, "gtrl": 2},
@@ -188,7 +188,9 @@ _DICTS = ("env", "train", "model", "planner", "method_seeds")   # StudyScale fie
 def scale(name: str, overrides: dict | None = None) -> StudyScale:
     """The named scale with `overrides` ({field: value}; `env.F`, `train.F`, `model.F`,
     `planner.F` set one key of those dicts, F dotted for a nested group such as
-    `env.randomization.hue`), GTRLError naming the valid names and fields otherwise."""
+    `env.randomization.hue` or `train.sac.actor_lr`; a SAC field's older flat name,
+    `train.actor_lr`, is taken as that), GTRLError naming the valid names and fields otherwise."""
+    from train.train_config import legacy_overrides
     if name not in SCALES:
         raise GTRLError(f"unknown study scale {name!r}; choose one of {sorted(SCALES)}")
     base = SCALES[name]
@@ -198,6 +200,8 @@ def scale(name: str, overrides: dict | None = None) -> StudyScale:
         if field and group in _DICTS:    # (a JSON / command-line list is a config tuple)
             value = tuple(value) if isinstance(value, list) else value
             changes[group] = {**changes.get(group, getattr(base, group)), field: value}
+            if group == "train":
+                changes[group] = legacy_overrides(changes[group])
             continue
         if field or key not in fields or key == "name":
             raise GTRLError(f"unknown study setting {key!r}; settable: "

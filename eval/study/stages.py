@@ -81,7 +81,7 @@ def _run_record(study: Study, layout: str, name: str, run) -> dict:
     cfg = study.method_config(name, layout)
     updates = _updates_per_chunk(read_csv(f"{run}/metrics.csv"), cfg)
     alpha = _per_seed_column(run, "alpha", c)
-    settle = alpha_settled(alpha, updates, cfg.alpha_lr)
+    settle = alpha_settled(alpha, updates, cfg.sac.alpha_lr)
     return {"run": str(run), "layout": layout, "seeds": int(c["success"].shape[0]),
             "summary": curve_lib.summary(c), "updates_per_agent": int(updates[-1]),
             "final_alpha": alpha[:, -1].tolist(), **settle,
