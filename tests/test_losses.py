@@ -6,6 +6,7 @@ import pytest
 
 from gtrl_jax import distributions, losses, sac
 from gtrl_jax.replay import Batch
+from gtrl_jax.sac_config import SACConfig
 
 
 class TinyNets:
@@ -141,9 +142,9 @@ def test_gradient_routing_per_layout():
 @pytest.mark.parametrize("layout", ["shared", "separate"])
 def test_sac_update_moves_targets_by_tau_and_is_deterministic(layout):
     nets, params, batch = TinyNets(), tiny_params(jax.random.PRNGKey(2)), hand_batch()
-    h = sac.SACHyper(tau=0.1, layout=layout, target_entropy=-2.0)
-    state = sac.init_state(params, h)
-    step = jax.jit(lambda s, b, k: sac.update(s, b, k, nets, h))
+    h = SACConfig(tau=0.1, target_entropy=-2.0)
+    state = sac.init_state(params, h, layout)
+    step = jax.jit(lambda s, b, k: sac.update(s, b, k, nets, h, layout))
     new, metrics = step(state, batch, jax.random.PRNGKey(5))
     again, _ = step(state, batch, jax.random.PRNGKey(5))
     jax.tree_util.tree_map(np.testing.assert_array_equal, new, again)
@@ -189,17 +190,18 @@ def _batch(key):
 def test_two_encoder_passes_per_update(two_passes, expected):
     """Shared layout: the reference update encodes 4 times (s' online for the next action, s'
     target, s for Q, s again for the actor); two_passes encodes s' once (target) and s once."""
-    h = sac.SACHyper(two_passes=two_passes)
-    state = sac.init_state(tiny_params(jax.random.PRNGKey(0)), h)
+    h = SACConfig(two_encoder_passes=two_passes)
+    state = sac.init_state(tiny_params(jax.random.PRNGKey(0)), h, "shared")
     CountingNets.passes = 0
     new, metrics = jax.jit(lambda st: sac.update(st, _batch(jax.random.PRNGKey(1)),
-                                                 jax.random.PRNGKey(2), CountingNets, h))(state)
+                                                 jax.random.PRNGKey(2), CountingNets, h,
+                                                 "shared"))(state)
     assert CountingNets.passes == expected
     assert all(np.isfinite(float(v)) for v in metrics.values())
     if two_passes:   # the next action comes from the target latent: with target == online at
-        ref_state = sac.init_state(tiny_params(jax.random.PRNGKey(0)), sac.SACHyper())
+        ref_state = sac.init_state(tiny_params(jax.random.PRNGKey(0)), SACConfig(), "shared")
         ref, _ = sac.update(ref_state, _batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2),
-                            TinyNets, sac.SACHyper())
+                            TinyNets, SACConfig(), "shared")
         # init (the target copies the online critic) the critic step is the same computation
         np.testing.assert_allclose(new.params["critic"]["v1"], ref.params["critic"]["v1"], rtol=1e-5)
 
@@ -221,21 +223,21 @@ def test_behaviour_term_of_the_actor_loss_hand_value():
         np.sum((np.tanh(np.asarray(mean)) - np.asarray(batch.action)) ** 2, axis=-1))
     np.testing.assert_allclose(float(with_bc - plain), want, rtol=1e-5)
     # the weight fades: after actor_delay + bc_decay updates the update equals plain SAC
-    h = sac.SACHyper(bc_weight=0.4, bc_decay=10)
-    state = sac.init_state(params, h).replace(updates=jnp.int32(10))
-    a, _ = sac.update(state, batch, key, TinyNets, h)
-    b, _ = sac.update(sac.init_state(params, sac.SACHyper()).replace(updates=jnp.int32(10)),
-                      batch, key, TinyNets, sac.SACHyper())
+    h = SACConfig(bc_weight=0.4, bc_decay=10)
+    state = sac.init_state(params, h, "shared").replace(updates=jnp.int32(10))
+    a, _ = sac.update(state, batch, key, TinyNets, h, "shared")
+    b, _ = sac.update(sac.init_state(params, SACConfig(), "shared").replace(updates=jnp.int32(10)),
+                      batch, key, TinyNets, SACConfig(), "shared")
     jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6), a.params, b.params)
 
 
 def test_actor_delay_trains_only_the_critic_heads_in_the_shared_layout():
     """Hot-start warm-up: for actor_delay updates the actor, α and (shared layout) the encoder
     keep their values while the Q heads learn; afterwards everything moves."""
-    h = sac.SACHyper(actor_delay=2)
-    state = sac.init_state(tiny_params(jax.random.PRNGKey(8)), h)
+    h = SACConfig(actor_delay=2)
+    state = sac.init_state(tiny_params(jax.random.PRNGKey(8)), h, "shared")
     batch = _batch(jax.random.PRNGKey(9))
-    step = jax.jit(lambda st, k: sac.update(st, batch, k, TinyNets, h))
+    step = jax.jit(lambda st, k: sac.update(st, batch, k, TinyNets, h, "shared"))
     s1, _ = step(state, jax.random.PRNGKey(1))
     for part in ("actor", "encoder"):
         jax.tree.map(np.testing.assert_array_equal, s1.params[part], state.params[part])
@@ -249,15 +251,15 @@ def test_actor_delay_trains_only_the_critic_heads_in_the_shared_layout():
 
 def test_hot_start_numbers_as_arguments_step_like_the_fixed_ones():
     """sac.update with a traced HotStart (one program for GoT-SAC and GTRL) takes the steps of
-    the SACHyper that holds those numbers, hot start and plain alike."""
+    the SACConfig that holds those numbers, hot start and plain alike."""
     params = tiny_params(jax.random.PRNGKey(10))
     batch = _batch(jax.random.PRNGKey(11))
-    plain = sac.SACHyper()
-    hot_h = sac.SACHyper(actor_delay=1, bc_weight=0.4, bc_decay=3)
-    step = jax.jit(lambda st, k, hot: sac.update(st, batch, k, TinyNets, plain, hot))
+    plain = SACConfig()
+    hot_h = SACConfig(actor_delay=1, bc_weight=0.4, bc_decay=3)
+    step = jax.jit(lambda st, k, hot: sac.update(st, batch, k, TinyNets, plain, "shared", hot))
     for h in (plain, hot_h):
-        fixed = jax.jit(lambda st, k, h=h: sac.update(st, batch, k, TinyNets, h))
-        a = b = sac.init_state(params, h)
+        fixed = jax.jit(lambda st, k, h=h: sac.update(st, batch, k, TinyNets, h, "shared"))
+        a = b = sac.init_state(params, h, "shared")
         for i in range(3):                    # a frozen update, then the fading behaviour term
             k = jax.random.PRNGKey(20 + i)
             a, _ = fixed(a, k)
@@ -265,24 +267,25 @@ def test_hot_start_numbers_as_arguments_step_like_the_fixed_ones():
             jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7),
                          a.params, b.params)
     # the hot start did change the steps (else this test could not fail)
-    c = sac.init_state(params, plain)
+    c = sac.init_state(params, plain, "shared")
     c, _ = step(c, jax.random.PRNGKey(20), sac.hot_start(hot_h))
     assert np.array_equal(c.params["actor"]["wm"], params["actor"]["wm"])
-    assert sac.init_state(params, plain, init_alpha=0.05).log_alpha == pytest.approx(np.log(0.05))
+    assert sac.init_state(params, plain, "shared", init_alpha=0.05).log_alpha == \
+        pytest.approx(np.log(0.05))
 
 
 def test_rates_as_arguments_step_like_the_fixed_ones_and_scale_the_step():
     """sac.update with traced Rates (a sweep's per-agent numbers) takes the steps of the
-    SACHyper that holds them; Adam's step is linear in its learning rate, so twice the rate
+    SACConfig that holds them; Adam's step is linear in its learning rate, so twice the rate
     moves each parameter twice as far from the same state, and γ/τ reach the update."""
     params = tiny_params(jax.random.PRNGKey(30))
     batch = _batch(jax.random.PRNGKey(31))
-    plain = sac.SACHyper()
-    step = jax.jit(lambda st, k, r: sac.update(st, batch, k, TinyNets, plain, rates=r))
-    for h in (plain, sac.SACHyper(actor_lr=3e-4, critic_lr=2e-3, alpha_lr=1e-3, gamma=0.9,
-                                  tau=0.05)):
-        fixed = jax.jit(lambda st, k, h=h: sac.update(st, batch, k, TinyNets, h))
-        a = b = sac.init_state(params, h)
+    plain = SACConfig()
+    step = jax.jit(lambda st, k, r: sac.update(st, batch, k, TinyNets, plain, "shared", rates=r))
+    for h in (plain, SACConfig(actor_lr=3e-4, critic_lr=2e-3, alpha_lr=1e-3, gamma=0.9,
+                               tau=0.05)):
+        fixed = jax.jit(lambda st, k, h=h: sac.update(st, batch, k, TinyNets, h, "shared"))
+        a = b = sac.init_state(params, h, "shared")
         for i in range(3):
             k = jax.random.PRNGKey(40 + i)
             a, ma = fixed(a, k)
@@ -291,7 +294,7 @@ def test_rates_as_arguments_step_like_the_fixed_ones_and_scale_the_step():
                          (a.params, a.target_params, a.log_alpha), (b.params, b.target_params,
                                                                     b.log_alpha))
             np.testing.assert_allclose(ma["critic_loss"], mb["critic_loss"], rtol=1e-6)
-    s0 = sac.init_state(params, plain)
+    s0 = sac.init_state(params, plain, "shared")
     key = jax.random.PRNGKey(50)
     one, _ = step(s0, key, sac.rates(plain))
     two, _ = step(s0, key, sac.rates(plain, actor_lr=2e-3, critic_lr=2e-3, alpha_lr=2e-4))

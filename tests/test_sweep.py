@@ -35,7 +35,13 @@ def test_grid_parsing_and_trials():
                                                  ("seed", 0))
     assert grid[0].combination == grid[1].combination == "world=open_room actor_lr=0.001"
     cfg = sweep.trial_config(spec, grid[-1])
-    assert (cfg.world, cfg.actor_lr, cfg.seed, cfg.env.image_width) == ("lab", 3e-4, 10, 16)
+    assert (cfg.world, cfg.sac.actor_lr, cfg.seed, cfg.env.image_width) == ("lab", 3e-4, 10, 16)
+    # a SAC field by its name in the group (sac.actor_lr, as TOML's [grid] sac.actor_lr = [...]
+    # or [grid.sac] gives it), or by its older flat name (actor_lr above): the same trial
+    nested = sweep.SweepSpec.from_dict({**spec.to_dict(), "grid": {"sac": {"actor_lr": [1e-3, 3e-4]},
+                                                                   "seed": [0, 10]}})
+    assert nested.grid[0] == ("sac.actor_lr", (1e-3, 3e-4))
+    assert sweep.trial_config(nested, sweep.trials(nested)[-1]) == cfg
     assert sweep.parse_grid(["env.pedestrians=0,8"]) == {"env.pedestrians": [0, 8]}
     for bad in (["actor_lr"], ["actor_lr=1,2", "actor_lr=3"]):
         with pytest.raises(GTRLError):
@@ -43,8 +49,10 @@ def test_grid_parsing_and_trials():
     with pytest.raises(GTRLError, match="unknown field"):
         sweep.trial_config(sweep.SweepSpec(grid=(("actor_rate", (1.0,)),)),
                            sweep.Trial(0, (("actor_rate", 1.0),)))
+    with pytest.raises(GTRLError, match=r"unknown field 'sac.actor_rate'.*'sac.actor_lr'"):
+        sweep.trial_config(sweep.SweepSpec(), sweep.Trial(0, (("sac.actor_rate", 1.0),)))
     with pytest.raises(GTRLError, match="sweep trial 000"):   # invalid values found up front
-        sweep.trial_config(sweep.SweepSpec(), sweep.Trial(0, (("gamma", 2.0),)))
+        sweep.trial_config(sweep.SweepSpec(), sweep.Trial(0, (("sac.gamma", 2.0),)))
 
 
 def test_cli_help_and_spec_errors(tmp_path, capsys):
@@ -57,6 +65,9 @@ def test_cli_help_and_spec_errors(tmp_path, capsys):
                     'env.image_width = 16\n')
     spec = sweep.load_spec(grid)          # what `--grid FILE` reads
     assert spec.grid == (("seed", (0, 1)),) and spec.fixed == (("env.image_width", 16),)
+    dotted = tmp_path / "d.toml"       # a dotted grid key is a TOML sub-table
+    dotted.write_text('[grid]\nsac.actor_lr = [1e-3, 3e-4]\n')
+    assert sweep.load_spec(dotted).grid == (("sac.actor_lr", (1e-3, 3e-4)),)
     cases = [(["--grid", str(grid), "--seeds", "2"], "drop --seeds"),
              (["--sweep", "actor_lr"], "NAME=V1,V2"),
              (["--sweep", "seeds=1,2"], "agents per trial"),

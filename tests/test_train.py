@@ -198,6 +198,73 @@ def test_no_retrace_after_first_chunk(smoke_run, tmp_path):
         hot.sac.init_alpha)
 
 
+def test_sac_marks_give_rates_hot_start_sweepable_and_the_program_key():
+    """The VARIES marks on SACConfig's fields are the one list: sac.Rates holds the AGENT
+    fields (= SWEEPABLE), sac.HotStart the RUN fields; the program key ignores RUN fields
+    always, AGENT fields with a sweep, and keeps every unmarked field."""
+    from gtrl_jax import sac, sac_config
+    marks = {f.name: f.metadata.get(sac_config.VARIES) for f in dataclasses.fields(tc.SACConfig)}
+    agent = tuple(k for k, v in marks.items() if v == sac_config.AGENT)
+    run = tuple(k for k, v in marks.items() if v == sac_config.RUN)
+    assert agent == ("actor_lr", "critic_lr", "alpha_lr", "gamma", "tau")
+    assert run == ("init_alpha", "actor_delay", "bc_weight", "bc_decay")
+    assert tuple(f.name for f in dataclasses.fields(sac.Rates)) == agent == tc.SWEEPABLE
+    assert tuple(f.name for f in dataclasses.fields(sac.HotStart)) == run
+    hot = sac.hot_start(tc.SACConfig(actor_delay=3, bc_decay=7, bc_weight=0.5))
+    assert (hot.actor_delay.dtype, hot.bc_decay.dtype, hot.bc_weight.dtype) == \
+        (jnp.int32, jnp.int32, jnp.float32) and int(hot.bc_decay) == 7
+    swept = tc.build(SMOKE, {"sweep": ("tau=0.01,0.02",)})
+    key = loop.program_key
+    for name, value in (("init_alpha", 0.5), ("actor_delay", 9), ("bc_weight", 0.3),
+                        ("bc_decay", 4)):              # run: never in the key
+        assert key(tc.build(SMOKE, {f"sac.{name}": value})) == key(SMOKE), name
+    for name in agent:                                  # agent: in it only without a sweep
+        changed = {f"sac.{name}": getattr(SMOKE.sac, name) / 2}
+        assert key(tc.build(SMOKE, changed)) != key(SMOKE), name
+        assert key(tc.build(swept, changed)) == key(swept), name
+    for name, value in (("target_every", 2), ("target_entropy", -1.0),
+                        ("two_encoder_passes", True)):   # unmarked: always in it
+        assert key(tc.build(swept, {f"sac.{name}": value})) != key(swept), name
+    with pytest.raises(GTRLError, match=r"sac\.actor_lr must be a finite number > 0"):
+        tc.SACConfig(actor_lr=0.0)
+
+
+def _flat_sac(d: dict) -> dict:
+    """A config dict as it was written before TrainConfig.sac: actor_lr etc. at the top."""
+    return {**{k: v for k, v in d.items() if k != "sac"}, **d["sac"]}
+
+
+@pytest.mark.slow                      # a chunk, its resume and an evaluation (~15 s)
+def test_a_run_folder_with_flat_sac_fields_loads_evaluates_and_resumes(smoke_run, tmp_path):
+    """A run folder from before TrainConfig.sac (config.json and checkpoint metas with flat
+    actor_lr etc.) loads, evaluates, and resumes to the numbers of the uninterrupted run."""
+    from eval.evaluate import evaluate_run
+    from train import run as run_lib
+    out = tmp_path / "old"
+    train(SMOKE, out, stop_after=1, preset="smoke")
+    config = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps(_flat_sac(config)))
+    for chunk in checkpoint.finished_checkpoints(out):
+        folder = out / "checkpoints" / str(chunk)
+        meta = json.loads((folder / "meta" / "metadata").read_text())
+        (folder / "meta" / "metadata").write_text(
+            json.dumps({**meta, "config": _flat_sac(meta["config"])}))
+        checkpoint.write_checksums(folder)     # sealed as that version sealed it
+    old = json.loads((out / "config.json").read_text())
+    assert "sac" not in old and old["actor_lr"] == SMOKE.sac.actor_lr
+    _, cfg, meta = policies.load_agents(out, None)
+    assert cfg == SMOKE and "sac" not in meta["config"]
+    ev = evaluate_run(out, None, None, 1, 2, agents="0", json_path=tmp_path / "old.json")
+    same = evaluate_run(smoke_run["dir"], 0, None, 1, 2, agents="0", json_path=tmp_path / "n.json")
+    assert ev["results"][0]["checkpoint_chunk"] == 0
+    assert ev["results"][0]["per_seed"] == same["results"][0]["per_seed"]
+    resumed = run_lib.resumed_config(out, "smoke", {}, {}, {})   # what --resume reads
+    assert resumed == SMOKE
+    train(resumed, out, resume=True, preset="smoke")
+    _same_metrics(out / "metrics.csv", smoke_run["dir"] / "metrics.csv")
+    _same_metrics(out / "metrics_per_seed.csv", smoke_run["dir"] / "metrics_per_seed.csv")
+
+
 def test_resume_equals_uninterrupted(smoke_run, tmp_path):
     out = tmp_path / "interrupted"
     train(SMOKE, out, stop_after=1, preset="smoke")

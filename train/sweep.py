@@ -67,6 +67,7 @@ class SweepSpec:
         fixed = d.get("fixed", {})
         if not isinstance(grid, dict) or not isinstance(fixed, dict):
             raise GTRLError("sweep spec: `grid` and `fixed` are tables (field = ...)")
+        grid = _flatten(grid)    # (a TOML `sub.field = [...]` is a sub-table: checked flat)
         for name, values in grid.items():
             if not isinstance(values, list) or not values:
                 raise GTRLError(f"sweep spec: grid.{name} must be a non-empty list of values")
@@ -75,7 +76,7 @@ class SweepSpec:
             worlds = [worlds]
         spec = SweepSpec(preset=str(d.get("preset", "paper")), seeds=d.get("seeds", 1),
                          worlds=tuple(worlds),
-                         grid=tuple((k, tuple(v)) for k, v in _flatten(grid).items()),
+                         grid=tuple((k, tuple(v)) for k, v in grid.items()),
                          fixed=tuple(_flatten(fixed).items()))
         if not isinstance(spec.seeds, int) or spec.seeds < 1:
             raise GTRLError(f"sweep spec: seeds must be an integer >= 1, got {spec.seeds!r}")
@@ -196,7 +197,7 @@ def _typed(cls, field: str, value, group: str):
     hints = typing.get_type_hints(cls)
     if field not in hints:
         prefix = "" if group == "train" else group + "."
-        raise GTRLError(f"sweep: unknown field {prefix}{field!r}; valid: "
+        raise GTRLError(f"sweep: unknown field {prefix + field!r}; valid: "
                         f"{sorted(prefix + f for f in hints)}")
     tp = hints[field]
     if tp is float and isinstance(value, int) and not isinstance(value, bool):
