@@ -194,3 +194,26 @@ def test_run_record_reads_updates_and_alpha_from_the_run_log(tmp_path):
     assert r["summary"]["final_success"] == 0.5
     assert not r["alpha_settled"]          # it fell at nearly Adam's full rate for 50 updates
     assert cfg.chunk_steps == 100
+
+
+def test_a_flat_sac_field_in_a_study_setting_or_folder_is_the_groups(tmp_path):
+    """`--set train.actor_lr=...` (the flat name of before TrainConfig.sac) sets sac.actor_lr,
+    and a study folder that saved the flat name reopens as the same study."""
+    import json
+
+    from eval.study.core import Study
+    from eval.study.scales import scale
+    flat = scale("smoke", {"train.actor_lr": 3e-4})
+    assert flat.train == {"sac.actor_lr": 3e-4} == scale("smoke", {"train.sac.actor_lr": 3e-4}).train
+    assert scale("cpu").train["sac.two_encoder_passes"] is True
+    study = Study(tmp_path / "s", flat)
+    assert study.base_config().sac.actor_lr == 3e-4
+    assert _design("cpu")["sac"]["gamma"] == 0.999
+    study.open()
+    path = tmp_path / "s" / "study.json"
+    saved = json.loads(path.read_text())
+    saved["sizes"]["train"] = {"actor_lr": 3e-4}         # as the older version saved it
+    path.write_text(json.dumps(saved))
+    study.open()                                          # the same study: no error
+    with pytest.raises(GTRLError, match="holds another study"):
+        Study(tmp_path / "s", scale("smoke", {"train.sac.actor_lr": 1e-4})).open()
