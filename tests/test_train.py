@@ -133,7 +133,7 @@ def test_a_sweep_runs_each_combination_as_the_run_of_its_values(smoke_run, tmp_p
     serves both sweeps (their values are arguments)."""
     from gtrl_jax import sac
     assert tc.SWEEPABLE == tuple(f.name for f in dataclasses.fields(sac.Rates))
-    lr = SMOKE.actor_lr
+    lr = SMOKE.sac.actor_lr
     sweep = tc.build(SMOKE, {"sweep": (f"actor_lr={lr:g},{lr / 4:g}",)})
     assert [a["actor_lr"] for a in sweep.agent_rates()] == [lr, lr / 4]
     summary = train(sweep, tmp_path / "sweep", preset="smoke")
@@ -190,14 +190,82 @@ def test_no_retrace_after_first_chunk(smoke_run, tmp_path):
     assert loop.TRACES["chunk"] == before
     # nor does a hot start of the same shapes (GTRL beside GoT-SAC): its numbers are arguments
     hot = tc.hot_start(SMOKE, {})
-    assert hot.actor_delay > 0 and hot.init_alpha != SMOKE.init_alpha
+    assert hot.sac.actor_delay > 0 and hot.sac.init_alpha != SMOKE.sac.init_alpha
     assert loop.get_program(hot).compiled is loop.get_program(SMOKE).compiled
     train(hot, tmp_path / "hot", preset="smoke")
     assert loop.TRACES["chunk"] == before
     # ... and they reached the program: alpha starts at init_alpha and stays during actor_delay
     first = _rows(tmp_path / "hot" / "metrics.csv")[0]
-    assert float(first["alpha"]) == pytest.approx(hot.init_alpha, rel=1e-6)
-    assert float(_rows(smoke_run["dir"] / "metrics.csv")[0]["alpha"]) != pytest.approx(hot.init_alpha)
+    assert float(first["alpha"]) == pytest.approx(hot.sac.init_alpha, rel=1e-6)
+    assert float(_rows(smoke_run["dir"] / "metrics.csv")[0]["alpha"]) != pytest.approx(
+        hot.sac.init_alpha)
+
+
+def test_sac_marks_give_rates_hot_start_sweepable_and_the_program_key():
+    """The VARIES marks on SACConfig's fields are the one list: sac.Rates holds the AGENT
+    fields (= SWEEPABLE), sac.HotStart the RUN fields; the program key ignores RUN fields
+    always, AGENT fields with a sweep, and keeps every unmarked field."""
+    from gtrl_jax import sac, sac_config
+    marks = {f.name: f.metadata.get(sac_config.VARIES) for f in dataclasses.fields(tc.SACConfig)}
+    agent = tuple(k for k, v in marks.items() if v == sac_config.AGENT)
+    run = tuple(k for k, v in marks.items() if v == sac_config.RUN)
+    assert agent == ("actor_lr", "critic_lr", "alpha_lr", "gamma", "tau")
+    assert run == ("init_alpha", "actor_delay", "bc_weight", "bc_decay")
+    assert tuple(f.name for f in dataclasses.fields(sac.Rates)) == agent == tc.SWEEPABLE
+    assert tuple(f.name for f in dataclasses.fields(sac.HotStart)) == run
+    hot = sac.hot_start(tc.SACConfig(actor_delay=3, bc_decay=7, bc_weight=0.5))
+    assert (hot.actor_delay.dtype, hot.bc_decay.dtype, hot.bc_weight.dtype) == \
+        (jnp.int32, jnp.int32, jnp.float32) and int(hot.bc_decay) == 7
+    swept = tc.build(SMOKE, {"sweep": ("tau=0.01,0.02",)})
+    key = loop.program_key
+    for name, value in (("init_alpha", 0.5), ("actor_delay", 9), ("bc_weight", 0.3),
+                        ("bc_decay", 4)):              # run: never in the key
+        assert key(tc.build(SMOKE, {f"sac.{name}": value})) == key(SMOKE), name
+    for name in agent:                                  # agent: in it only without a sweep
+        changed = {f"sac.{name}": getattr(SMOKE.sac, name) / 2}
+        assert key(tc.build(SMOKE, changed)) != key(SMOKE), name
+        assert key(tc.build(swept, changed)) == key(swept), name
+    for name, value in (("target_every", 2), ("target_entropy", -1.0),
+                        ("two_encoder_passes", True)):   # unmarked: always in it
+        assert key(tc.build(swept, {f"sac.{name}": value})) != key(swept), name
+    with pytest.raises(GTRLError, match=r"sac\.actor_lr must be a finite number > 0"):
+        tc.SACConfig(actor_lr=0.0)
+
+
+def _flat_sac(d: dict) -> dict:
+    """A config dict as it was written before TrainConfig.sac: actor_lr etc. at the top."""
+    return {**{k: v for k, v in d.items() if k != "sac"}, **d["sac"]}
+
+
+@pytest.mark.slow                      # a chunk, its resume and an evaluation (~15 s)
+def test_a_run_folder_with_flat_sac_fields_loads_evaluates_and_resumes(smoke_run, tmp_path):
+    """A run folder from before TrainConfig.sac (config.json and checkpoint metas with flat
+    actor_lr etc.) loads, evaluates, and resumes to the numbers of the uninterrupted run."""
+    from eval.evaluate import evaluate_run
+    from train import run as run_lib
+    out = tmp_path / "old"
+    train(SMOKE, out, stop_after=1, preset="smoke")
+    config = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps(_flat_sac(config)))
+    for chunk in checkpoint.finished_checkpoints(out):
+        folder = out / "checkpoints" / str(chunk)
+        meta = json.loads((folder / "meta" / "metadata").read_text())
+        (folder / "meta" / "metadata").write_text(
+            json.dumps({**meta, "config": _flat_sac(meta["config"])}))
+        checkpoint.write_checksums(folder)     # sealed as that version sealed it
+    old = json.loads((out / "config.json").read_text())
+    assert "sac" not in old and old["actor_lr"] == SMOKE.sac.actor_lr
+    _, cfg, meta = policies.load_agents(out, None)
+    assert cfg == SMOKE and "sac" not in meta["config"]
+    ev = evaluate_run(out, None, None, 1, 2, agents="0", json_path=tmp_path / "old.json")
+    same = evaluate_run(smoke_run["dir"], 0, None, 1, 2, agents="0", json_path=tmp_path / "n.json")
+    assert ev["results"][0]["checkpoint_chunk"] == 0
+    assert ev["results"][0]["per_seed"] == same["results"][0]["per_seed"]
+    resumed = run_lib.resumed_config(out, "smoke", {}, {}, {})   # what --resume reads
+    assert resumed == SMOKE
+    train(resumed, out, resume=True, preset="smoke")
+    _same_metrics(out / "metrics.csv", smoke_run["dir"] / "metrics.csv")
+    _same_metrics(out / "metrics_per_seed.csv", smoke_run["dir"] / "metrics_per_seed.csv")
 
 
 def test_resume_equals_uninterrupted(smoke_run, tmp_path):
@@ -305,14 +373,17 @@ def test_corrupt_mismatched_and_partial_checkpoints(smoke_run, tmp_path):
         checkpoint.Checkpoints(run, read_only=True).restore(prog.abstract_state())
     # Resuming a finished-with-another-config folder through the CLI checks the config too.
     meta = checkpoint.Checkpoints(smoke_run["dir"], read_only=True).read_meta()
-    assert checkpoint.config_mismatch(meta["config"], tc.build(SMOKE, {"gamma": 0.9}).to_dict())
+    assert checkpoint.config_mismatch(meta["config"], tc.build(SMOKE, {"sac.gamma": 0.9}).to_dict())
     # a checkpoint written before a TrainConfig field existed (sweep, say) resumes: the
     # missing field counts as its default, any real difference still shows
     from train.run import checkpoint_config_diffs
     older = {k: v for k, v in meta["config"].items() if k != "sweep"}
     assert checkpoint_config_diffs(older, SMOKE) == []
-    assert checkpoint_config_diffs(older, tc.build(SMOKE, {"gamma": 0.9})) == [
-        f"gamma: checkpoint {SMOKE.gamma!r} vs now 0.9"]
+    assert checkpoint_config_diffs(older, tc.build(SMOKE, {"sac.gamma": 0.9})) == [
+        f"sac.gamma: checkpoint {SMOKE.sac.gamma!r} vs now 0.9"]
+    # one written before the sac group (flat actor_lr etc.) too
+    flat = {k: v for k, v in meta["config"].items() if k != "sac"}
+    assert checkpoint_config_diffs({**flat, **meta["config"]["sac"]}, SMOKE) == []
 
 
 def test_init_from_pretrained_export(smoke_run, tmp_path):
