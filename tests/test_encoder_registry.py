@@ -50,9 +50,9 @@ def test_a_toy_encoder_in_one_file_trains_exports_and_runs_in_the_numpy_runtime(
         "embed": {"kernel": (shape[2], model.dim), "bias": (model.dim,)}}
     assert nets.latent_dim == model.dim + model.goal_dim
 
-    h = sac.SACHyper(layout=model.critic_layout)
-    state, metrics = jax.jit(lambda s, b, k: sac.update(s, b, k, nets, h))(
-        sac.init_state(params, h), _batch(jax.random.PRNGKey(1), shape, cfg.batch_size),
+    h, layout = cfg.sac, model.critic_layout
+    state, metrics = jax.jit(lambda s, b, k: sac.update(s, b, k, nets, h, layout))(
+        sac.init_state(params, h, layout), _batch(jax.random.PRNGKey(1), shape, cfg.batch_size),
         jax.random.PRNGKey(2))
     assert all(np.isfinite(float(v)) for v in metrics.values())
     trained = state.params
