@@ -100,6 +100,16 @@ def conv_valid(x, kernel, stride: int):
     return jnp.concatenate(cols, axis=-1) @ kernel.reshape(k * k * c_in, c_out)
 
 
+def module_inputs(module, obs, kind: str):
+    """(image uint8, goal float32) of a transformer encoder module's observation, checked, and
+    its attention perturbation checked against the model (at trace time; make_encoder checks
+    too, a module built directly is checked here)."""
+    inputs = check_observation(obs, module.cfg, module.image_shape)
+    if module.perturbation is not None:
+        module.perturbation.check_model(module.cfg, kind)
+    return inputs
+
+
 def check_observation(obs, cfg, image_shape: tuple[int, int, int]):
     """Validate an observation dict against the config and the networks' image shape
     (H, W, C·K); return (image uint8, goal float32).

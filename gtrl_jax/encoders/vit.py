@@ -57,9 +57,7 @@ def flax_forward(module, obs, return_attention: bool = False):
     from gtrl_jax.encoders import flax_layers as fl
 
     cfg = module.cfg
-    image, goal = fl.check_observation(obs, cfg, module.image_shape)
-    if module.perturbation is not None:           # trace time; make_encoder checks too
-        module.perturbation.check_model(cfg, NAME)
+    image, goal = fl.module_inputs(module, obs, NAME)
     dt = fl.compute_dtype(cfg)
     x = fl.cast(fl.Linear(cfg.dim, name="patch_embed", dtype=dt)(fl.patchify(image, cfg.grid)),
                 jnp.float32, dt)
