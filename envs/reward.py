@@ -5,6 +5,8 @@ and the numpy robot runtime can mirror them line by line.
 """
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 
 
@@ -41,3 +43,22 @@ def reward(prev_dist, dist, v, omega, prev_omega, success, collision, cfg):
     }
     total = terms["r_h"] + terms["r_a"] + terms["r_g"] + terms["r_c"] + terms["r_s"]
     return total.astype(jnp.float32), terms
+
+
+def horizon_values(cfg, gamma: float) -> dict[str, float]:
+    """Two discounted returns that decide whether the reward leads to the goal at all.
+
+    `driving_on`: driving straight on at v_max for ever, r_a = v_max every step. Time-outs are
+    truncations and bootstrap, so an episode's end does not stop this stream: it is worth
+    v_max / (1 - gamma). `reaching_goal`: driving straight at v_max to a goal at
+    goal_max_distance, collecting r_a + r_h every step and goal_reward on the last. When the
+    first exceeds the second, a policy that roams without arriving beats one that arrives (the
+    reference code's gamma = 0.999 with v_max = 1 m/s: 1000 against about 420), and SAC learns to
+    avoid goals once it can avoid walls. Plain floats, so tests and config checks need no jax.
+    """
+    step = cfg.v_max * cfg.dt
+    steps = max(1, math.ceil((cfg.goal_max_distance - cfg.goal_radius) / step))
+    per_step = cfg.v_max + cfg.eta_h * step
+    geometric = (1 - gamma ** steps) / (1 - gamma)
+    return {"driving_on": cfg.v_max / (1 - gamma),
+            "reaching_goal": per_step * geometric + gamma ** (steps - 1) * cfg.goal_reward}

@@ -48,8 +48,8 @@ class SACConfig:
     """Adam learning rate of the critic (and of the encoder in the shared layout)."""
     alpha_lr: float = _field(1e-4, AGENT)
     """Adam learning rate of log alpha."""
-    gamma: float = _field(0.999, AGENT)
-    """Discount factor."""
+    gamma: float = _field(0.99, AGENT)
+    """Discount factor (reference code: 0.999, under which roaming outweighs arriving: docs/REFERENCE.md)."""
     tau: float = _field(0.005, AGENT)
     """Polyak rate of the target critic."""
     target_every: int = _field(1)

@@ -99,7 +99,7 @@ def test_presets_are_valid_and_paper_matches_reference():
     s = p.sac
     assert (p.num_envs, p.batch_size, p.buffer_size, s.actor_lr, s.critic_lr, s.alpha_lr,
             s.gamma, s.tau, p.updates_per_step, p.total_steps, s.init_alpha) == \
-           (1, 32, 20_000, 1e-3, 1e-3, 1e-4, 0.999, 0.005, 1, 100_000, 1.0)
+           (1, 32, 20_000, 1e-3, 1e-3, 1e-4, 0.99, 0.005, 1, 100_000, 1.0)
     assert s.target_entropy is None and p.model.action_dim == 2 and p.env.max_steps == 200
     assert (p.env.image_width, p.env.image_height, p.model.encoder) == (160, 120, "got")
     for name, cfg in tc.PRESETS.items():

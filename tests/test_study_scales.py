@@ -208,7 +208,7 @@ def test_a_flat_sac_field_in_a_study_setting_or_folder_is_the_groups(tmp_path):
     assert scale("cpu").train["sac.two_encoder_passes"] is True
     study = Study(tmp_path / "s", flat)
     assert study.base_config().sac.actor_lr == 3e-4
-    assert _design("cpu")["sac"]["gamma"] == 0.999
+    assert _design("cpu")["sac"]["gamma"] == 0.99
     study.open()
     path = tmp_path / "s" / "study.json"
     saved = json.loads(path.read_text())

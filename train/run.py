@@ -242,6 +242,8 @@ def print_run_header(out, cfg, start: int, preset, resumed_from: int | None) -> 
             else f"new run in {out}{source}")
     print(f"gtrl train: {what}: chunks {start}..{cfg.num_chunks - 1} of {cfg.num_chunks}, "
           f"{cfg.chunk_steps} env steps per agent each; config:\n{tc.describe(cfg)}", flush=True)
+    for warning in tc.objective_warnings(cfg):
+        print(f"gtrl train: warning: {warning}", flush=True)
 
 
 def _compile_key(cfg) -> str:

@@ -180,6 +180,24 @@ def describe(cfg: TrainConfig, width: int = 100) -> str:
     return "\n".join(parts)
 
 
+def objective_warnings(cfg: TrainConfig) -> list[str]:
+    """Warnings about the objective a config sets (not errors: reproducing the reference code's
+    setting is legitimate). One today: a discount under which driving on without arriving is
+    worth more than arriving (envs.reward.horizon_values), checked for every agent's gamma."""
+    from envs.reward import horizon_values
+    out = []
+    for gamma in sorted({rates["gamma"] for rates in cfg.agent_rates()}):
+        v = horizon_values(cfg.env, gamma)
+        if v["driving_on"] > v["reaching_goal"]:
+            out.append(
+                f"sac.gamma={gamma:g}: driving on at v_max is worth v_max/(1-gamma) = "
+                f"{v['driving_on']:.0f}, more than reaching the farthest goal "
+                f"({v['reaching_goal']:.0f}); time-outs bootstrap, so the agents can learn to "
+                f"roam instead of arriving (docs/REFERENCE.md, discount); 0.99 keeps the goal "
+                f"worth more")
+    return out
+
+
 # Fields a sweep may vary between the agents of one program: the SACConfig fields marked AGENT,
 # which reach it as per-agent arrays (gtrl_jax.sac.Rates), not as constants, so they vmap like
 # the seeds. A sweep entry names one as NAME or sac.NAME.
@@ -325,8 +343,9 @@ def _presets() -> dict[str, TrainConfig]:
                       conv_kernel=3, goal_embed_dim=8)
     near_goals = dict(goal_min_distance=1.0, goal_max_distance=3.0)
     return {
-        # docs/REFERENCE.md: 1 env, batch 32, buffer 20 k, lr 1e-3 / 1e-3 / 1e-4 (alpha), gamma 0.999,
-        # tau 0.005 every step, one update per env step, 100 k env steps (500 x <= 200).
+        # docs/REFERENCE.md: 1 env, batch 32, buffer 20 k, lr 1e-3 / 1e-3 / 1e-4 (alpha), tau
+        # 0.005 every step, one update per env step, 100 k env steps (500 x <= 200); gamma 0.99,
+        # not the reference code's 0.999 (docs/REFERENCE.md, discount).
         "paper": TrainConfig(),
         # GPU: 64 envs, 8 updates of batch 256 per vector step = the paper's replay ratio
         # (32 sampled transitions per env step) in 8x fewer, 8x larger batches. Provisional:
@@ -347,7 +366,7 @@ def _presets() -> dict[str, TrainConfig]:
                              actor_hidden=(64, 64), critic_hidden=(64, 32)),
                         num_envs=16, total_steps=40_000, chunk_steps=2_048, buffer_size=20_000,
                         batch_size=128, updates_per_step=2, learning_starts=512,
-                        random_steps=1_024, sac=SACConfig(gamma=0.99), checkpoint_every=5),
+                        random_steps=1_024, checkpoint_every=5),
         # the paper's setting in the lab with 8 pedestrians walking it (envs/pedestrians.py)
         "lab-crowd": _preset("lab", dict(pedestrians=8), {}),
     }
