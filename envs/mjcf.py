@@ -19,6 +19,10 @@ from __future__ import annotations
 
 import math
 
+import jax
+import mujoco
+
+from envs.mjx_import import mjx
 from envs.world import World
 
 ROBOT_MASS = 20.0          # kg, about an AgileX Scout Mini
@@ -80,10 +84,6 @@ def world_to_mjcf(world: World, timestep: float, footprint: tuple[float, float])
 
 def build_model(world: World, timestep: float, footprint: tuple[float, float]):
     """(mujoco.MjModel, mjx.Model, robot body id) for `world`."""
-    import jax
-    import mujoco
-    from envs.mjx_import import mjx
-
     mj_model = mujoco.MjModel.from_xml_string(world_to_mjcf(world, timestep, footprint))
     robot_body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "robot")
     # This process's own device: mjx's default, jax.devices()[0], belongs to process 0 in a

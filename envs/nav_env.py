@@ -139,7 +139,6 @@ class NavEnv:
         """GTRLError unless pose (x, y, yaw) is a free start (footprint clearance at least
         collision_margin, inside the bounds) and goal (x, y) a free point inside the bounds.
         Host-side numpy: call it outside jit (`reset_to` does, for concrete arrays)."""
-        import numpy as np
         pose, goal = np.asarray(pose, np.float64), np.asarray(goal_xy, np.float64)
         if pose.shape != (3,) or goal.shape != (2,):
             raise GTRLError(f"reset_to needs pose (x, y, yaw) and goal (x, y), got shapes "

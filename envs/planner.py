@@ -55,6 +55,8 @@ import dataclasses
 import math
 from typing import Any, Literal, NamedTuple
 
+import numpy as np
+
 from gtrl_common.errors import GTRLError, check
 
 LETHAL, INSCRIBED, MAX_NON_LETHAL = 254.0, 253.0, 252.0   # move_base's cost values
@@ -229,7 +231,6 @@ class DWAPlanner:
 
     def __init__(self, env, cfg: PlannerConfig | None = None):
         jax, jnp = _jax()
-        import numpy as np
         from envs.raycast import analytic_scene
 
         cfg = cfg or PlannerConfig()

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.mjx_import import mjx
 from envs.randomization import blur, camera_rays
 from envs.shading import shade, shading_tables, to_uint8
 from envs.world import WorldArrays
@@ -239,8 +240,6 @@ def cast_mjx(mjx_model: Any, data: Any, robot_body: int, origin, dirs_world):
 
     origin: (3,) camera position; dirs_world: (P, 3) unit directions in the world frame.
     """
-    from envs.mjx_import import mjx
-
     def one(vec):
         return mjx.ray(mjx_model, data, origin, vec, bodyexclude=robot_body)
 

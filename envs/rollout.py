@@ -16,6 +16,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from envs.wrappers import map_where
+
 # Outcome codes per episode: 0 unfinished, 1 goal, 2 collision, 3 time-out.
 SUCCESS, COLLISION, TIMEOUT = 1, 2, 3
 
@@ -102,8 +104,6 @@ def _queue(env, keys, max_steps, policy, begin, slots) -> dict:
     """The queue schedule: `slots` envs, each starting the next key of the list (begin() runs
     only for those envs, see envs.wrappers.map_where) when its episode ended or ran max_steps;
     at first every env is one that ended (begin is traced once)."""
-    from envs.wrappers import map_where
-
     n = keys.shape[0]
     shapes = jax.eval_shape(jax.vmap(begin), keys[:slots])
     state = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)

@@ -9,6 +9,7 @@ vertical sky/ceiling gradient; pixels outside the lens circle are black (also af
 from __future__ import annotations
 
 import dataclasses
+from statistics import NormalDist
 
 import jax
 import jax.numpy as jnp
@@ -110,7 +111,6 @@ NOISE_BITS = 10  # per channel; 3 channels share one 32-bit random word per pixe
 
 def gaussian_table(std: float) -> np.ndarray:
     """std * Phi^-1((k + 0.5) / 2^NOISE_BITS), k = 0..2^NOISE_BITS - 1: the Gaussian's quantiles."""
-    from statistics import NormalDist
     levels = 2 ** NOISE_BITS
     q = NormalDist().inv_cdf
     return (std * np.array([q((k + 0.5) / levels) for k in range(levels)])).astype(np.float32)

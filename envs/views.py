@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import math
 
+import jax
+import numpy as np
+from PIL import Image, ImageDraw
+
+from envs import make_env
+from envs.expert import Expert
 from gtrl_jax.runtime import frame_stack
 
 
 def top_down_map(world, poses, height_px: int, numbers: bool = True):
     """PIL image of the world seen from above with the poses drawn as numbered arrows."""
-    from PIL import Image, ImageDraw
     xmin, ymin, xmax, ymax = world.bounds
     scale = height_px / (ymax - ymin)
     width_px = int(math.ceil((xmax - xmin) * scale))
@@ -35,8 +40,6 @@ def top_down_map(world, poses, height_px: int, numbers: bool = True):
 
 def frame_grid(frames, labels, cols: int, scale: int):
     """PIL image of uint8 (H, W, 1|3) frames in rows of `cols`, each upscaled and labelled."""
-    import numpy as np
-    from PIL import Image, ImageDraw
     frames = [np.repeat(f, 3, axis=-1) if f.shape[-1] == 1 else f for f in frames]
     h, w = frames[0].shape[0] * scale, frames[0].shape[1] * scale
     rows, label = int(math.ceil(len(frames) / cols)), 12
@@ -51,7 +54,6 @@ def frame_grid(frames, labels, cols: int, scale: int):
 
 def beside(left, right):
     """The two PIL images side by side (4 px apart, white), as tall as the left one."""
-    from PIL import Image
     out = Image.new("RGB", (left.width + right.width + 4, left.height), (255, 255, 255))
     out.paste(left, (0, 0))
     out.paste(right, (left.width + 4, 0))
@@ -62,10 +64,6 @@ def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int
                 same_pose: bool = False):
     """(PIL image, poses) of `count` frames from random free poses (or all from the first one:
     with domain randomisation on, its randomised looks side by side)."""
-    import jax
-    import numpy as np
-
-    from envs import make_env
     env = make_env(world_spec, config)
     keys = jax.random.split(jax.random.key(seed), count)
     states = jax.jit(jax.vmap(env.reset))(keys)
@@ -85,12 +83,6 @@ def render_grid(world_spec, config, count: int, seed: int, cols: int, scale: int
 def walk_grid(world_spec, config, count: int, seed: int, cols: int, scale: int, every: int):
     """(PIL image, poses): one episode driven by the privileged expert, the camera frame every
     `every` steps, beside a map with the robot's poses and every pedestrian's track."""
-    import jax
-    import numpy as np
-    from PIL import ImageDraw
-
-    from envs import make_env
-    from envs.expert import Expert
     env = make_env(world_spec, config)
     expert = Expert(env)
     state = jax.jit(env.reset)(jax.random.key(seed))
