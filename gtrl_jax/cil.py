@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from gtrl_jax.runtime import policy_file
 from gtrl_jax.encoders.flax_layers import Conv, Linear, check_observation, dummy_observation
 from gtrl_common.errors import GTRLError
+from gtrl_jax.export import flatten, write_policy_file
 from gtrl_jax.model_config import ModelConfig
 from gtrl_jax.networks import jit_once
 
@@ -78,8 +79,6 @@ class CILPolicy:
 def save(params, model_cfg: ModelConfig, path, env_config) -> None:
     """Write CIL parameters + meta to `path` (a policy file of format 'gtrl-cil', atomic);
     `env_config`: the EnvConfig of the demonstrations (see policy_file.policy_meta)."""
-    from gtrl_jax.export import flatten, write_policy_file
-
     meta = policy_file.policy_meta(dataclasses.asdict(model_cfg), env_config, fmt=FORMAT)
     write_policy_file(path, flatten(params), meta)
 

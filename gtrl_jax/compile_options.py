@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import functools
 
+import jax
+import numpy as np
+
 LEVEL_0 = {"xla_backend_optimization_level": 0}
 CPU_QUICK = {"xla_cpu_use_fusion_emitters": False}
 
@@ -21,8 +24,6 @@ CPU_QUICK = {"xla_cpu_use_fusion_emitters": False}
 def option_known(name: str, value) -> bool:
     """Whether this jaxlib's XLA accepts compile option `name` (options come and go between
     releases)."""
-    import jax
-    import numpy as np
     try:
         jax.jit(lambda x: x + 1).lower(np.float32(0)).compile({name: value})
     except jax.errors.JaxRuntimeError:

@@ -11,12 +11,14 @@ from __future__ import annotations
 import dataclasses
 import datetime
 
+import jax
 import numpy as np
 
 from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
 from gtrl_jax.runtime import inference, policy_file
 from gtrl_jax.model_config import ModelConfig
+from gtrl_jax.networks import make_networks
 
 
 def flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
@@ -70,10 +72,6 @@ class JaxPolicy:
 
     def __init__(self, params, model_cfg: ModelConfig, image_shape, *, v_max: float,
                  omega_max: float):
-        import jax
-
-        from gtrl_jax.networks import make_networks
-
         self.params, self.model_cfg = params, model_cfg
         self.v_max, self.omega_max = float(v_max), float(omega_max)
         nets = make_networks(model_cfg, image_shape)

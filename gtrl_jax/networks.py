@@ -50,6 +50,7 @@ from gtrl_jax import distributions
 from gtrl_jax.attention_perturbation import AttentionPerturbation
 from gtrl_jax.encoders.flax_layers import Linear, dummy_observation, make_encoder
 from gtrl_common.errors import GTRLError
+from gtrl_jax.compile_options import quick_compile
 from gtrl_jax.model_config import ModelConfig
 
 __all__ = ["ModelConfig", "Networks", "make_networks", "ActorHead", "TwinCritic"]
@@ -97,7 +98,6 @@ def jit_once(fn):
     optimised, the single program takes 2-4 times longer to compile than this
     (gtrl_jax.compile_options.quick_compile). Called while tracing (inside jit, vmap,
     eval_shape) it is plain `fn`, part of the caller's program."""
-    from gtrl_jax.compile_options import quick_compile
     compiled = jax.jit(fn, compiler_options=quick_compile())
 
     def call(*args):
