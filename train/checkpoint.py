@@ -28,12 +28,23 @@ GTRLError that says what to do.
 """
 from __future__ import annotations
 
+import contextlib
+import errno
+import hashlib
+import io
+import json
+import logging
 import os
 import pathlib
+import re
+import shutil
+import sys
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 
+from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
 
 CHECKSUMS = "gtrl-checksums.json"
@@ -75,8 +86,6 @@ def recovery_hint(run_dir) -> str:
 
 def _require_space(directory: pathlib.Path, nbytes: int) -> None:
     """OSError(ENOSPC) unless the disk holding `directory` has room for ~nbytes more."""
-    import errno
-    import shutil
     folder = directory
     while not folder.exists():
         folder = folder.parent
@@ -98,9 +107,6 @@ class _quiet_worker_errors:
     LOGGERS = ("absl", "asyncio")
 
     def __enter__(self):
-        import contextlib
-        import io
-        import logging
         self._buffer = io.StringIO()
         self._redirect = contextlib.redirect_stderr(self._buffer)
         self._redirect.__enter__()
@@ -124,15 +130,12 @@ class _quiet_worker_errors:
 
 
 def _remove_partial(directory: pathlib.Path, chunk: int) -> None:
-    import shutil
     for path in directory.glob(f"{chunk}.orbax-checkpoint-tmp*"):
         shutil.rmtree(path, ignore_errors=True)
 
 
 def _save_error(where: pathlib.Path, error: Exception, noise: str) -> OSError:
     """One OSError for a failed save: the errno when the storage layer reported one."""
-    import errno
-    import re
     text = f"{error} {noise}"
     code = re.search(r"os_error_code='(\d+)'|\[Errno (\d+)\]", text)
     number = int(next(g for g in code.groups() if g)) if code else errno.EIO
@@ -142,16 +145,12 @@ def _save_error(where: pathlib.Path, error: Exception, noise: str) -> OSError:
 
 
 def _digest(path: pathlib.Path) -> str:
-    import hashlib
     with path.open("rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def write_checksums(step_dir: pathlib.Path) -> None:
     """SHA-256 of every file below a finished checkpoint folder, into CHECKSUMS (atomic)."""
-    import json
-
-    from gtrl_common.atomic import write_atomic
     sums = {str(p.relative_to(step_dir)): _digest(p) for p in sorted(step_dir.rglob("*"))
             if p.is_file() and p.name != CHECKSUMS}
     write_atomic(step_dir / CHECKSUMS, lambda f: f.write(json.dumps(sums, indent=0).encode()))
@@ -160,7 +159,6 @@ def write_checksums(step_dir: pathlib.Path) -> None:
 def verify_checksums(step_dir: pathlib.Path, items: tuple[str, ...]) -> str | None:
     """None if every recorded file below `items` (sub-folders of the checkpoint) still has its
     checksum, else what differs (a missing checksum file too: the checkpoint is unsealed)."""
-    import json
     path = step_dir / CHECKSUMS
     if not path.is_file():
         return f"it has no {CHECKSUMS} (unsealed)"
@@ -185,7 +183,6 @@ RESUMABLE_CHANGES = ("total_steps", "checkpoint_every", "keep_checkpoints", "pro
 
 
 def _manager(directory: pathlib.Path, keep: int | None, read_only: bool = False):
-    import orbax.checkpoint as ocp
     options = ocp.CheckpointManagerOptions(
         max_to_keep=keep, create=not read_only, enable_async_checkpointing=False)
     return ocp.CheckpointManager(directory.absolute(), options=options,
@@ -242,7 +239,6 @@ class Checkpoints:
         line); any other failure of the save (the checksum file's too) leaves no partial folder
         and raises one OSError, with orbax's worker-thread tracebacks kept off the terminal;
         its message says how to go on (checkpoint.recovery_hint)."""
-        import orbax.checkpoint as ocp
         nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves((state, params)))
         _require_space(self.directory, nbytes)
         meta = {**meta, "leaves": leaf_table(state)}
@@ -261,7 +257,6 @@ class Checkpoints:
             try:
                 write_checksums(self.directory / str(chunk))
             except OSError as e:    # an unsealed checkpoint would not be used: do not leave one
-                import shutil
                 shutil.rmtree(self.directory / str(chunk), ignore_errors=True)
                 raise _save_error(self.directory / str(chunk), e, "") from None
 
@@ -277,7 +272,6 @@ class Checkpoints:
 
     def read_meta(self, chunk: int | None = None) -> dict:
         """The JSON metadata of a checkpoint (default: the newest)."""
-        import orbax.checkpoint as ocp
         chunk = self._pick(chunk)
         try:
             return self._mngr.restore(chunk, args=ocp.args.Composite(
@@ -290,7 +284,6 @@ class Checkpoints:
     def restore(self, abstract_state, chunk: int | None = None):
         """(state, meta) of a checkpoint; `abstract_state` gives structure, shapes, dtypes and
         shardings (jax.ShapeDtypeStruct leaves, e.g. from jax.eval_shape)."""
-        import orbax.checkpoint as ocp
         chunk = self._pick(chunk)
         self._verify(chunk, ("state",))
         meta = self.read_meta(chunk)
@@ -331,7 +324,6 @@ class Checkpoints:
 
     def restore_params(self, chunk: int | None = None):
         """The `params` item (numpy arrays, leading seed axis) and meta of a checkpoint."""
-        import orbax.checkpoint as ocp
         chunk = self._pick(chunk)
         self._verify(chunk, ("params",))
         meta = self.read_meta(chunk)
@@ -360,7 +352,6 @@ class Checkpoints:
         if chunk is None:
             newer = [s for s in unsealed if s > steps[-1]]
             if newer and newer[-1] not in self._warned:
-                import sys
                 self._warned.add(newer[-1])
                 print(f"gtrl: warning: checkpoint {self.directory / str(newer[-1])} "
                       f"{_UNSEALED}; using checkpoint {steps[-1]}, the newest sealed one",
@@ -381,8 +372,6 @@ _UNSEALED = (f"has no {CHECKSUMS} (its save was cut off before the checksums wer
 def set_aside_unsealed(run_dir) -> list[pathlib.Path]:
     """Move the unsealed checkpoints of a run folder to RUN/untrusted-checkpoints/<chunk> (a
     resumed run saves those chunks anew); returns where they went."""
-    import shutil
-    import sys
     moved = []
     for chunk in unsealed_checkpoints(run_dir):
         source = pathlib.Path(run_dir) / "checkpoints" / str(chunk)

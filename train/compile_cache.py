@@ -8,8 +8,14 @@ a second are not stored.
 """
 from __future__ import annotations
 
+import json
 import os
 import pathlib
+import warnings
+
+import jax
+
+from gtrl_common.atomic import write_atomic
 
 
 def cache_dir() -> pathlib.Path | None:
@@ -25,7 +31,6 @@ def enable() -> pathlib.Path | None:
     folder = cache_dir()
     if folder is None:
         return None
-    import jax
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError:                     # a read-only home: compile as before, uncached
@@ -33,7 +38,6 @@ def enable() -> pathlib.Path | None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # A cache entry that cannot be written (full disk, `ulimit -f`) or read back (a truncated
     # one) only costs a compile: not worth a warning on every run's terminal.
-    import warnings
     warnings.filterwarnings("ignore", message="Error (writing|reading) persistent compilation "
                                               "cache entry")
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
@@ -51,7 +55,6 @@ def _times_file() -> pathlib.Path | None:
 
 
 def _read_times() -> dict:
-    import json
     path = _times_file()
     try:
         times = json.loads(path.read_text()) if path is not None else {}
@@ -69,9 +72,6 @@ def first_chunk_estimate(program: str) -> float | None:
 
 def record_first_chunk(program: str, seconds: float) -> None:
     """Remember the first chunk's seconds for the next run of `program` (best effort)."""
-    import json
-
-    from gtrl_common.atomic import write_atomic
     path = _times_file()
     if path is None:
         return

@@ -20,8 +20,10 @@ import dataclasses
 import json
 import pathlib
 
+import jax
 import numpy as np
 
+from envs.expert import rollout
 from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
 from gtrl_common.folders import check_new_folder
@@ -165,10 +167,6 @@ def collect(env, expert, world_name: str, episodes: int, seed: int = 0, noise: f
             batch: int = 50, keep_failed: bool = False, max_attempts: int | None = None,
             jit_options: dict | None = None):
     """Run the expert until `episodes` are kept. Returns (frames, goal, action, episode_start, stats)."""
-    import jax
-
-    from envs.expert import rollout
-
     if not (isinstance(episodes, int) and episodes >= 1):
         raise GTRLError(f"episodes must be an integer >= 1, got {episodes!r}")
     if not (isinstance(batch, int) and batch >= 1):

@@ -28,10 +28,19 @@ checkpoint: the same command with `--resume` continues.
 """
 from __future__ import annotations
 
+import codecs
 import os
 import re
+import signal
 import subprocess
 import sys
+import threading
+import time
+import traceback
+
+import jax
+from jax.experimental import multihost_utils
+import numpy as np
 
 from gtrl_common.errors import GTRLError
 
@@ -44,12 +53,10 @@ _PEER_LOSS = re.compile(r"Gloo|Connection (closed|reset)|Broken pipe|coordinatio
 
 
 def process_index() -> int:
-    import jax
     return jax.process_index()
 
 
 def process_count() -> int:
-    import jax
     return jax.process_count()
 
 
@@ -78,8 +85,6 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                init_timeout: int = 300) -> None:
     """Connect this process to the others (before anything touches a jax device); all three
     of coordinator / num_processes / process_id, or none of them (the cluster's variables)."""
-    import jax
-
     given = [v is not None for v in (coordinator, num_processes, process_id)]
     if any(given) and not all(given):
         raise GTRLError("--coordinator, --num-processes and --process-id go together: pass all "
@@ -103,25 +108,19 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                         f"({str(e).splitlines()[0][:300]})") from None
     # Nobody writes the run folder before every process has read it (`gtrl train` decides
     # "new run or resume" before it connects).
-    from jax.experimental import multihost_utils
     multihost_utils.sync_global_devices("gtrl-start")
 
 
 def agree_any(flag: bool) -> bool:
     """True on every process if it is True on any (one small collective; free alone)."""
-    import jax
     if jax.process_count() == 1:
         return bool(flag)
-    import numpy as np
-    from jax.experimental import multihost_utils
     return bool(np.any(multihost_utils.process_allgather(np.asarray([bool(flag)]))))
 
 
 def watch_parent() -> None:
     """In the supervised child: end at once if the supervisor goes (killed with SIGKILL, it
     cannot stop its child), so that no orphan keeps training or holds the others up."""
-    import threading
-    import time
     parent = os.getppid()
 
     def watch():
@@ -138,8 +137,6 @@ def lost_peer(error: BaseException) -> None:
     another process is gone is reported once, by the supervisor (after a pause in which the
     runtime's own abort, which names that process, usually arrives); anything else is a bug
     and keeps its traceback."""
-    import time
-    import traceback
     text = (str(error).strip().splitlines() or [type(error).__name__])[0][:300]
     if not _PEER_LOSS.search(f"{type(error).__name__} {error}"):
         traceback.print_exc()
@@ -160,16 +157,12 @@ def exit_now(code: int) -> None:
 def supervise(argv: list[str]) -> int:
     """Run `python -m cli *argv` as a child (CHILD_ENV set), passing its output through; an
     abort by JAX's distributed runtime (another process died) becomes one error line."""
-    import signal
-    import threading
-
     env = {**os.environ, CHILD_ENV: "1"}
     child = subprocess.Popen([sys.executable, "-m", "cli", *argv], env=env,
                              stderr=subprocess.PIPE)
     held: list[str] = []          # the runtime's fatal report, kept off the terminal
 
     def relay():
-        import codecs
         decode = codecs.getincrementaldecoder("utf-8")(errors="replace").decode
         pending = ""
         while data := os.read(child.stderr.fileno(), 65536):

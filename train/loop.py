@@ -29,6 +29,7 @@ one machine (gloo collectives); several hosts and GPUs have not been run.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from typing import Any
 
@@ -36,14 +37,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from envs import make_env
 from envs.wrappers import batched_autoreset_step, final_observation
 from gtrl_jax import replay as rb
 from gtrl_jax import sac
 from gtrl_jax import sac_config
 from gtrl_jax.compile_options import fast_compile_options
 from gtrl_common.errors import check
+from gtrl_jax.networks import make_networks
 
 TRACES = {"chunk": 0}   # incremented each time the chunk program is traced (tests: no retrace)
 
@@ -318,7 +322,6 @@ _PROGRAMS: dict = {}
 def program_key(cfg) -> str:
     """Configs that compile to the same program (fields that only steer Python, or reach the
     programs as arguments, are blanked)."""
-    import json
     d = cfg.to_dict()
     for name in ("total_steps", "checkpoint_every", "keep_checkpoints", "progress", "seed",
                  "random_steps", "eval_every", "eval_seeds", "eval_episodes", "stop_at_success"):
@@ -345,9 +348,6 @@ def cached_programs() -> int:
 def get_program(cfg, mesh: Mesh | None = None) -> Program:
     """The Program of a config, built once per process: the env, the networks and the compiled
     chunk are reused by every run with an equal config (a resumed run, eval after train)."""
-    from envs import make_env
-    from gtrl_jax.networks import make_networks
-
     key = (program_key(cfg), None if mesh is None else (mesh.axis_names, mesh.devices.shape,
                                                          tuple(d.id for d in mesh.devices.flat)))
     prog = _PROGRAMS.get(key)
@@ -366,7 +366,6 @@ def to_numpy(x) -> np.ndarray:
     if isinstance(x, jax.Array) and not x.is_fully_addressable and x.is_fully_replicated:
         return np.asarray(x.addressable_data(0))       # every process holds all of it
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        from jax.experimental import multihost_utils
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)
 

@@ -17,10 +17,16 @@ import os
 import pathlib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from gtrl_common.errors import GTRLError
+from gtrl_jax import cil
+from gtrl_jax.export import export_policy, JaxPolicy
+from gtrl_jax.model_config import ModelConfig
+from gtrl_jax.networks import make_networks
 from gtrl_jax.runtime import policy_file
+from train import train_config
 from train.checkpoint import Checkpoints
 
 # ModelConfig fields that only shape the critic: a pre-trained actor may differ in them.
@@ -78,8 +84,6 @@ def load_pretrained(path, model_cfg, env_config, template: dict) -> dict:
 def load_agents(run_dir, chunk: int | None):
     """(params of every agent as numpy arrays with a leading agent axis, TrainConfig,
     checkpoint meta) from a run's checkpoint (the newest when chunk is None)."""
-    from train import train_config
-
     ckpts = Checkpoints(run_dir, read_only=True)
     try:
         params, meta = ckpts.restore_params(chunk)
@@ -104,8 +108,6 @@ def export_agent(run_dir, chunk: int | None, agent: int, out) -> dict:
     """Export agent `agent` of a run's checkpoint (newest when chunk is None) to the policy
     file `out`; returns its metadata. Its source names the run folder by its name only
     ('paper/checkpoints/49 (agent 0, seed 0, 100000 env steps)')."""
-    from gtrl_jax.export import export_policy
-
     params, cfg, meta = load_agent(run_dir, chunk, agent)
     # the run folder's name, not its path: a shipped file must not name the machine's folders
     source = (f"{pathlib.Path(run_dir).resolve().name}/checkpoints/{meta['chunk']} (agent "
@@ -115,8 +117,6 @@ def export_agent(run_dir, chunk: int | None, agent: int, out) -> dict:
 
 def jax_policy(run_dir, chunk: int | None = None, agent: int = 0):
     """The JAX twin (gtrl_jax.export.JaxPolicy) of `export_agent(run_dir, chunk, agent, ...)`."""
-    from gtrl_jax.export import JaxPolicy
-
     params, cfg, _ = load_agent(run_dir, chunk, agent)
     return JaxPolicy(params, cfg.model, cfg.env.image_shape, v_max=cfg.env.v_max,
                      omega_max=cfg.env.omega_max)
@@ -125,10 +125,6 @@ def jax_policy(run_dir, chunk: int | None = None, agent: int = 0):
 def load_imitation_policy(path):
     """(policy object with deterministic_action, params, ModelConfig, meta) from a pre-training
     output: policy.npz (GoT/ViT/ConvNet encoder + actor) or cil.npz, or the folder holding it."""
-    import jax.numpy as jnp
-
-    from gtrl_jax.model_config import ModelConfig
-
     path = os.fspath(path)
     if os.path.isdir(path):
         found = [p for p in ("policy.npz", "cil.npz") if os.path.isfile(os.path.join(path, p))]
@@ -138,10 +134,8 @@ def load_imitation_policy(path):
     meta, _ = _read(path, (policy_file.FORMAT, policy_file.CIL_FORMAT))
     shape = policy_file.image_shape(meta)
     if meta["format"] == policy_file.CIL_FORMAT:
-        from gtrl_jax import cil
         params, model_cfg, _ = cil.load(path)
         return cil.CILPolicy(model_cfg, shape), params, model_cfg, meta
-    from gtrl_jax.networks import make_networks
 
     model_cfg = ModelConfig(**policy_file.model_fields(meta))
     nets = make_networks(model_cfg, shape)

@@ -25,6 +25,7 @@ import pathlib
 
 import numpy as np
 
+from envs.env_config import from_dict
 from gtrl_common import dataclass_flags
 from gtrl_common.errors import check
 from gtrl_common.errors import GTRLError
@@ -97,8 +98,6 @@ def image_shape_of(demos) -> tuple[int, int, int]:
 
 def env_config_of(demos):
     """The EnvConfig the dataset was collected with (from its manifest)."""
-    from envs.env_config import from_dict
-
     raw = demos.manifest.get("env")
     if not isinstance(raw, dict):
         raise GTRLError("the dataset manifest has no env config; collect it again with `gtrl collect`")

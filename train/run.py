@@ -21,21 +21,32 @@ crash, a full disk, Ctrl-C) starts afresh; what it logged is first moved to RUN/
 """
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import os
 import pathlib
+import shutil
+import signal
+import socket
 import sys
+import threading
 import time
 
+import jax
+import numpy as np
+
+from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
+from gtrl_jax.export import export_policy
+from train import (checkpoint, compile_cache, distributed, loop, policies, run_log,
+                   train_config as tc)
+from train.checkpoint import finished_checkpoints, unsealed_checkpoints
 
 
 def resumed_config(out, preset: str | None, train_kw: dict, env_kw: dict, model_kw: dict):
     """The TrainConfig of the run in `out` with the allowed overrides (`checkpoint.
     RESUMABLE_CHANGES`) applied; GTRLError for anything else."""
-    from train import checkpoint
-    from train import train_config as tc
-
     out = pathlib.Path(out)
     saved_path = out / "config.json"
     if not saved_path.is_file():
@@ -57,7 +68,6 @@ def resumed_config(out, preset: str | None, train_kw: dict, env_kw: dict, model_
 
 
 def _write_json_atomic(path: pathlib.Path, obj) -> None:
-    from gtrl_common.atomic import write_atomic
     write_atomic(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
 
 
@@ -74,7 +84,6 @@ def restartable(out) -> bool:
     """A run folder that may be started afresh in place: its run stopped before its first
     finished checkpoint (a bad start, a crash, a full disk, Ctrl-C during compile), so there is
     nothing to resume; `set_aside_previous_start` keeps what it logged."""
-    from train.checkpoint import finished_checkpoints
     out = pathlib.Path(out)
     return out.is_dir() and (out / "config.json").is_file() and not finished_checkpoints(out)
 
@@ -97,8 +106,6 @@ def set_aside_previous_start(out) -> pathlib.Path | None:
     """Before a fresh start in a restartable folder: move what its earlier start left (logged
     chunks, unsealed checkpoints, best/) into RUN/previous-start/ (an older one stays, as
     previous-start.1, ...); None when it left nothing worth keeping."""
-    import shutil
-    from train.checkpoint import unsealed_checkpoints
     out = pathlib.Path(out)
     if not (logged_chunks(out) or unsealed_checkpoints(out) or (out / "best").exists()):
         return None
@@ -118,14 +125,10 @@ class RunLock:
     never blocks; a second live process on the same folder gets one GTRLError."""
 
     def __init__(self, out):
-        from train import distributed
         self.path = pathlib.Path(out) / distributed.lock_name()
         self._fd = None
 
     def __enter__(self):
-        import fcntl
-        import socket
-
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -148,7 +151,6 @@ class RunLock:
     def check(cls, out) -> None:
         """The GTRLError of a second process now, without taking the lock or creating anything:
         so that nothing about a folder in use is said (or done) before the refusal."""
-        import fcntl
         path = cls(out).path
         try:
             fd = os.open(path, os.O_RDWR)
@@ -181,7 +183,6 @@ class StopRequest:
         self._old = {}
 
     def _handle(self, signum, frame):
-        import signal
         if self.signal is not None:
             raise KeyboardInterrupt
         self.signal = signal.Signals(signum).name
@@ -189,15 +190,12 @@ class StopRequest:
               f"(send it again to stop at once)", flush=True)
 
     def __enter__(self):
-        import signal
-        import threading
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._old[sig] = signal.signal(sig, self._handle)
         return self
 
     def __exit__(self, *exc):
-        import signal
         for sig, old in self._old.items():
             signal.signal(sig, old)
 
@@ -205,9 +203,6 @@ class StopRequest:
 def checkpoint_config_diffs(saved: dict, cfg) -> list[str]:
     """What differs between a checkpoint's config and cfg; fields added to TrainConfig since
     the checkpoint was written count as their defaults (an older run folder still resumes)."""
-    from train import checkpoint
-    from train import train_config as tc
-
     try:
         saved = tc.from_dict(saved).to_dict()
     except GTRLError:       # fields this version does not know: compared as saved
@@ -236,7 +231,6 @@ def check_resume_target(out, cfg, meta: dict) -> bool:
 def print_run_header(out, cfg, start: int, preset, resumed_from: int | None) -> None:
     """The run's first lines: what runs (new or resumed, how many chunks) and the resolved
     config (train_config.describe)."""
-    from train import train_config as tc
     source = f" (preset {preset})" if preset else ""
     what = (f"resuming {out} from checkpoint {resumed_from}" if resumed_from is not None
             else f"new run in {out}{source}")
@@ -246,11 +240,6 @@ def print_run_header(out, cfg, start: int, preset, resumed_from: int | None) -> 
 
 def _compile_key(cfg) -> str:
     """What a first chunk's time depends on: the program, jax and the devices."""
-    import hashlib
-
-    import jax
-
-    from train import loop
     text = "|".join([loop.program_key(cfg), jax.__version__, jax.default_backend(),
                      str(jax.device_count())])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -260,7 +249,6 @@ def announce_compile(prog, cfg) -> str | None:
     """Say that the first chunk compiles, with last time's duration when known (instead of a
     progress bar standing at 0 %); None when this process compiled the program already, else
     the key to record the first chunk's time under (train.compile_cache)."""
-    from train import compile_cache
     if "chunk" in prog.compiled:
         return None
     key = _compile_key(cfg)
@@ -285,12 +273,6 @@ def keep_best(out, cfg, chunk: int, params, evaluation: list[dict]) -> dict | No
     """Export the best agent of this evaluation (success, then return) to RUN/best/policy.npz,
     with RUN/best/best.json, if it beats the policy kept there; returns its record if so. The
     new folder replaces the old one by renames, so RUN/best is always one whole policy."""
-    import shutil
-
-    import jax
-    import numpy as np
-
-    from gtrl_jax.export import export_policy
     out = pathlib.Path(out)
     agent = max(range(len(evaluation)),
                 key=lambda a: (evaluation[a]["success"], evaluation[a]["return"]))
@@ -329,10 +311,6 @@ def train(cfg, out_dir, resume: bool = False, init_path=None, stop_after: int | 
     when cfg.stop_at_success did. `evaluator` (needed when cfg.eval_every > 0): params with a
     leading agent axis (numpy) -> per agent {"success", "return"} on the fixed evaluation set
     (eval.training_eval.fixed_set_evaluator(cfg))."""
-    import jax
-
-    from train import loop, policies
-
     if cfg.eval_every and evaluator is None:
         raise GTRLError("eval_every needs an evaluator: pass evaluator="
                         "eval.training_eval.fixed_set_evaluator(cfg) to train()")
@@ -349,11 +327,6 @@ def train(cfg, out_dir, resume: bool = False, init_path=None, stop_after: int | 
 
 def _train_locked(cfg, out, prog, resume, init_params, init_path, stop_after, preset, deadline,
                   evaluator=None):
-    import jax
-
-    from train import checkpoint, compile_cache, distributed, loop
-    from train import run_log
-
     lead = jax.process_index() == 0
     if resume:
         with checkpoint.Checkpoints(out, read_only=True) as ckpts:

@@ -21,12 +21,17 @@ a warning says which chunks are lost, and RUN/metrics_incomplete.txt records it.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import pathlib
+import sys
 import time
+import warnings
 
 import numpy as np
+from tqdm import tqdm
 
+from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
 
 LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss")
@@ -124,10 +129,6 @@ def write_sweep_table(cfg, path) -> None:
 
 def write_csv_atomic(path, fill) -> None:
     """Call `fill(text_file)` to write the CSV at `path` (gtrl_common.atomic.write_atomic)."""
-    import io
-
-    from gtrl_common.atomic import write_atomic
-
     def write(f):
         text = io.TextIOWrapper(f, encoding="utf-8", newline="")
         fill(text)
@@ -261,7 +262,6 @@ class RunLogger:
             return
         self.dir.mkdir(parents=True, exist_ok=True)
         if start_chunk > 0:
-            import sys
             for note in recover_missing(self.dir, start_chunk):
                 print(f"gtrl train: warning: {note}", file=sys.stderr)
         _rewrite_upto(self.csv, COLUMNS, start_chunk - 1)
@@ -312,8 +312,7 @@ class RunLogger:
                         self._tb.add_scalar(f"seed_{r['seed']}/{key}", r[key], step)
             self._tb.flush()
         if self._bar is None and self._bar_args is not None:
-            from tqdm import tqdm          # starts after this chunk: its rate leaves out compiling
-            args = self._bar_args
+            args = self._bar_args          # starts after this chunk: its rate leaves out compiling
             self._bar = tqdm(total=args["total"], initial=args["initial"] + steps_this_chunk,
                              unit="step", dynamic_ncols=True, desc="env steps/agent")
         elif self._bar is not None:
@@ -374,7 +373,6 @@ class _quiet:
     """Silence numpy's 'mean of empty slice' for chunks without finished episodes."""
 
     def __enter__(self):
-        import warnings
         self._w = warnings.catch_warnings()
         self._w.__enter__()
         warnings.simplefilter("ignore", RuntimeWarning)

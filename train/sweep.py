@@ -23,15 +23,27 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import itertools
 import json
 import math
 import pathlib
 import re
 import time
+import tomllib
 import typing
 
+import numpy as np
+from scipy import stats
+
+from envs.env_config import EnvConfig
+from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
+from gtrl_jax.model_config import ModelConfig
+from gtrl_jax.sac_config import SACConfig
+from train import compile_cache, run as run_lib, train_config as tc
+from train.checkpoint import finished_checkpoints
+from train.run_log import read_csv
 
 ROW_KEYS = ("env_steps", "return", "success_rate", "collision_rate", "timeout_rate",
             "episode_length")
@@ -96,7 +108,6 @@ def _flatten(table: dict, prefix: str = "") -> dict:
 
 def load_spec(path) -> SweepSpec:
     """A sweep spec from a TOML file (see docs: preset, seeds, worlds, [grid], [fixed])."""
-    import tomllib
     try:
         with open(path, "rb") as f:
             return SweepSpec.from_dict(tomllib.load(f))
@@ -161,11 +172,6 @@ def trials(spec: SweepSpec) -> list[Trial]:
 
 def trial_config(spec: SweepSpec, trial: Trial):
     """The TrainConfig of a trial (GTRLError naming the trial if it is not a valid one)."""
-    from envs.env_config import EnvConfig
-    from gtrl_jax.model_config import ModelConfig
-    from gtrl_jax.sac_config import SACConfig
-    from train import train_config as tc
-
     parts = {"train": {}, "env": {}, "model": {}, "sac": {}}
     values = tc.legacy_overrides(dict((*spec.fixed, *trial.values)))   # flat actor_lr: sac's
     for name, value in values.items():
@@ -212,11 +218,6 @@ def _typed(cls, field: str, value, group: str):
 def run_trial(spec_dict: dict, index: int, out: str) -> dict:
     """Run (or finish) one trial in this process; returns its result (also OUT/trials/<name>/
     result.json). Safe to call again: a finished trial is only read back."""
-    from gtrl_common.atomic import write_atomic
-    from train import compile_cache
-    from train import run as run_lib
-    from train.checkpoint import finished_checkpoints
-
     compile_cache.enable()           # (a Ray worker is a process of its own)
     spec = SweepSpec.from_dict(spec_dict)
     trial = trials(spec)[index]
@@ -241,7 +242,6 @@ def run_trial(spec_dict: dict, index: int, out: str) -> dict:
 
 
 def _last_rows(seed_csv: pathlib.Path) -> list[dict]:
-    from train.run_log import read_csv
     rows = read_csv(seed_csv)
     last = max(r["chunk"] for r in rows)
     return [{"seed": int(r["seed"]), **{k: r[k] for k in ROW_KEYS}}
@@ -250,8 +250,6 @@ def _last_rows(seed_csv: pathlib.Path) -> list[dict]:
 
 def prepare(spec: SweepSpec, out, resume: bool) -> list[Trial]:
     """Check every trial's config, write (or compare) OUT/sweep.json; the trials."""
-    from gtrl_common.atomic import write_atomic
-
     out = pathlib.Path(out)
     grid = trials(spec)
     for trial in grid:
@@ -328,8 +326,6 @@ def run_ray(spec: SweepSpec, out, grid: list[Trial], address: str | None = None,
 def write_tables(out, results: list[dict]) -> list[dict]:
     """OUT/results.csv (per trial and agent) and OUT/summary.csv (per combination); returns
     the summary rows."""
-    from gtrl_common.atomic import write_atomic
-
     out = pathlib.Path(out)
     fields = list(dict.fromkeys(k for r in results for k in r["values"]))
     rows = [{"trial": r["name"], "combination": r["combination"],
@@ -352,9 +348,6 @@ def write_tables(out, results: list[dict]) -> list[dict]:
 
 def _stats(key: str, values: list[float]) -> dict:
     """mean, std, IQM and its 95 % bootstrap interval of the finite values."""
-    import numpy as np
-    from scipy import stats
-
     x = np.asarray([v for v in values if math.isfinite(v)], np.float64)
     out = {f"{key}_mean": math.nan, f"{key}_std": math.nan, f"{key}_iqm": math.nan,
            f"{key}_iqm_low": math.nan, f"{key}_iqm_high": math.nan}
@@ -373,7 +366,6 @@ def _stats(key: str, values: list[float]) -> dict:
 
 
 def _write_csv(path: pathlib.Path, rows: list[dict], write_atomic) -> None:
-    import io
     columns = list(dict.fromkeys(k for r in rows for k in r))
     buf = io.StringIO()
     w = csv.DictWriter(buf, columns)

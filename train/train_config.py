@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import struct
+import textwrap
 import typing
 
 from gtrl_common import dataclass_flags
@@ -157,9 +159,6 @@ def describe(cfg: TrainConfig, width: int = 100) -> str:
     """The resolved config in NAME=value lines: every training and sac. field, and the env.
     and model. fields that differ from their defaults (the run folder's config.json holds them
     all)."""
-    import json
-    import textwrap
-
     def text(value):
         return value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
 
@@ -283,7 +282,6 @@ def from_file(path) -> tuple[TrainConfig, set]:
     """(TrainConfig, the training fields the file sets) from a JSON file as `gtrl train
     --print-config` writes it (or a run folder's config.json); fields it leaves out keep their
     defaults. GTRLError naming what is wrong."""
-    import json
     where = f"config file {str(path)!r}"
     try:
         with open(path, encoding="utf-8") as f:
