@@ -18,8 +18,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import networkx as nx
+from networkx.algorithms.flow import build_residual_network, preflow_push
 import numpy as np
 
+from eval.figures import save_figure
 from gtrl_jax.attention_perturbation import perturb_attention
 
 __all__ = ["readout_attention", "gini", "shannon", "tv_distance", "concentration", "rollout",
@@ -169,9 +172,6 @@ def _flow_network(a: np.ndarray, output_token: int):
     layer L, the sink alone. Layer 0 is one source node 'in' whose edge capacities
     `_input_flow` sets to input token j's before each solve, so the residual network (the
     costly part of a networkx call) is built once per frame."""
-    import networkx as nx
-    from networkx.algorithms.flow import build_residual_network
-
     layers, tokens = a.shape[0], a.shape[-1]
     graph = nx.DiGraph()
     graph.add_node((layers, output_token))
@@ -186,8 +186,6 @@ def _flow_network(a: np.ndarray, output_token: int):
 
 def _input_flow(network, a: np.ndarray, j: int, output_token: int) -> float:
     """Max flow from input node (0, j) to (L, output_token) on `_flow_network`'s network."""
-    from networkx.algorithms.flow import preflow_push
-
     graph, residual = network
     for target, edge in residual.succ["in"].items():
         edge["capacity"] = a[0, target[1], j]
@@ -330,6 +328,5 @@ def save_attention_grid(rows: Sequence[dict], path) -> Path:
     for row, ax in zip(rows, axes):
         attention_figure(row["image"], row["goal"], row["values"], row["grid"],
                          query_patch=row.get("query_patch"), title=row.get("title"), ax=ax)
-    from eval.figures import save_figure
     save_figure(fig, path)
     return path

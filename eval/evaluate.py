@@ -11,9 +11,19 @@ from __future__ import annotations
 import pathlib
 
 import jax
+from tqdm import tqdm
 
+from envs import make_env
+from envs.env_config import EnvConfig
+from envs.expert import rollout
 from eval import protocol
+from gtrl_common import dataclass_flags
 from gtrl_common.errors import GTRLError
+from gtrl_jax.compile_options import fast_compile_options
+from gtrl_jax.networks import make_networks
+from gtrl_jax.runtime import policy_file
+from train.policies import load_agents, load_imitation_policy
+from train.train_config import preset as get_preset
 
 
 def agent_indices(spec: str, seeds: int) -> list[int]:
@@ -34,7 +44,6 @@ class _Bar:
     """A tqdm bar over every episode of an evaluation (off: nothing printed)."""
 
     def __init__(self, total: int, enabled: bool):
-        from tqdm import tqdm
         self.bar = tqdm(total=total, unit="episode", desc="evaluating", disable=not enabled,
                         dynamic_ncols=True)
 
@@ -51,16 +60,10 @@ def evaluate_run(run_dir, chunk, world, eval_seeds, episodes, agents="all", json
     `env_overrides`: EnvConfig fields changed from the run's own (e.g. the domain
     randomisation of envs.randomization.ranges(...), or pedestrians). `progress`: a progress
     bar over the episodes of every agent (the numbers do not depend on it)."""
-    from envs import make_env
-    from gtrl_jax.networks import make_networks
-    from gtrl_jax.compile_options import fast_compile_options
-    from train.policies import load_agents
-
     params, cfg, meta = load_agents(run_dir, chunk)
     world = world or cfg.world
     env_cfg = cfg.env
     if env_overrides:
-        from gtrl_common import dataclass_flags
         env_cfg = dataclass_flags.replace(env_cfg, **env_overrides)
     env = make_env(world, env_cfg)
     nets = make_networks(cfg.model, cfg.image_shape)
@@ -103,9 +106,6 @@ def policy_file_env(meta: dict, base, same_images: bool = False, source: str = "
     """The EnvConfig `base` (defaults or a preset's env) with what the policy file's metadata
     fixes. `same_images`: refuse a `base` whose image geometry differs from the file's (a
     preset's env that renders other images is the env of another policy)."""
-    from gtrl_common import dataclass_flags
-    from gtrl_jax.runtime import policy_file
-
     try:
         fields = {name: type(getattr(base, name))(meta[key])
                   for name, key in POLICY_ENV_FIELDS.items() if meta.get(key) is not None}
@@ -127,16 +127,9 @@ def evaluate_policy_file(path, world: str | None, eval_seeds: int, episodes: int
     returns {"results", "table", "json_path"} like `evaluate_run`. The env: `preset`'s env and
     world (default: EnvConfig's defaults and the lab) with the file's camera geometry, goal
     normaliser, action mapping, control period and goal radius, then `env_overrides`."""
-    from envs.env_config import EnvConfig
-    from envs.nav_env import make_env
-    from gtrl_common import dataclass_flags
-    from gtrl_jax.compile_options import fast_compile_options
-    from train.policies import load_imitation_policy
-
     path = pathlib.Path(path)
     nets, params, model_cfg, meta = load_imitation_policy(path)
     if preset is not None:
-        from train.train_config import preset as get_preset
         cfg = get_preset(preset)
         base, world, fast = cfg.env, world or cfg.world, cfg.fast_compile
     else:
@@ -166,9 +159,6 @@ def evaluate_imitation(path, world: str, env_cfg, num_seeds: int = 20, episodes:
     """A pre-trained (imitation-only) policy file on its own, with the paper's protocol.
 
     jit_options go to jax.jit (e.g. train.fast_compile_options(True) for tiny CPU runs)."""
-    from envs.nav_env import make_env
-    from train.policies import load_imitation_policy
-
     policy, params, _, _ = load_imitation_policy(path)
     env = make_env(world, env_cfg)
     return protocol.evaluate(env, policy, params, world, env_cfg.max_steps, env_cfg.dt,
@@ -180,8 +170,6 @@ def evaluate_expert(env, expert, world: str, num_seeds: int = 20, episodes: int 
     """The expert on the fixed evaluation set of eval/protocol.py (same start/goal pairs).
 
     Episodes run `batch` at a time (the last batch is padded, so one compilation serves all)."""
-    from envs.expert import rollout
-
     keys = protocol.evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
     run = jax.jit(lambda k: rollout(env, expert, k, env.config.max_steps), **(jit_options or {}))
     out = protocol.run_in_batches(run, keys, batch)

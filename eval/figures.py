@@ -4,10 +4,13 @@ from __future__ import annotations
 import io
 import pathlib
 
+import numpy as np
+
+from gtrl_common.atomic import write_atomic
+
 
 def save_figure(fig, path, dpi: int = 110) -> pathlib.Path:
     """Write a matplotlib figure as PNG atomically (a killed study never leaves half a file)."""
-    from gtrl_common.atomic import write_atomic
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi)
     write_atomic(path, lambda f: f.write(buffer.getvalue()))
@@ -20,7 +23,6 @@ def boxplot(groups: dict, path, ylabel: str, title: str) -> pathlib.Path:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     names = list(groups)
     data = [np.asarray(groups[n], float)[np.isfinite(groups[n])] for n in names]

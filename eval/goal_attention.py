@@ -20,10 +20,13 @@ each episode's frames, then over episodes.
 """
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from envs.rollout import run_episodes
 from eval import attention as att
-from gtrl_jax import encoders
+from gtrl_jax import distributions, encoders
 from gtrl_jax.runtime import frame_stack
 
 __all__ = ["mirrored_goal", "swapped_goal", "readout_recorder", "episode_metrics",
@@ -51,12 +54,6 @@ def readout_recorder(env, nets, max_steps: int, jit_options: dict | None = None)
     block's readout row per head, key 0 dropped, not renormalised), readout_blocks
     (n, blocks, heads, P), outcome. One compiled program per (env, networks); N >= 2 for the
     swapped goal."""
-    import jax
-    import jax.numpy as jnp
-
-    from envs.rollout import run_episodes
-    from gtrl_jax import distributions
-
     if not attentive(nets.config):
         raise ValueError("goal sensitivity needs a readout token: encoder 'got' or a "
                          "class-token ViT (vit_pool='cls')")

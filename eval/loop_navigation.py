@@ -47,7 +47,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from PIL import Image, ImageDraw
 
+from envs.expert import Expert
+from envs.views import top_down_map
+from envs.world_catalog import load_world
+from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError, check
 
 JITTER_XY = 0.2                     # metres, each of x and y
@@ -281,8 +286,6 @@ def expert_paths(env, route: LoopRoute, expert=None, keys=None, leg_time_s: floa
     Host-side (it checks the result): GTRLError unless the expert reaches every goal in time
     without a collision from every start, since its path must be a safe place to put a robot
     back on and the route must be drivable from wherever a repetition starts."""
-    from envs.expert import Expert
-
     env = env.unwrapped
     route = LoopRoute(*route)
     policy = expert_policy(expert or Expert(env), route)
@@ -416,10 +419,6 @@ def loop_figure(world, records_by_method: dict, path, height_px: int = 600) -> N
     start (arrow) and goals (numbered); every repetition of every method as a thin line in the
     method's colour, its engagements as x (where a collision or a failed leg made a human carry
     the robot); a legend below. Written atomically (temp file + rename, the umask's mode)."""
-    from envs.views import top_down_map
-    from envs.world_catalog import load_world
-    from gtrl_common.atomic import write_atomic
-
     check(len(records_by_method) >= 1, "loop_figure needs at least one method")
     folder = os.path.dirname(os.path.abspath(os.fspath(path)))
     check(os.path.isdir(folder), f"output folder {folder!r} does not exist; create it first")
@@ -441,8 +440,6 @@ def loop_figure(world, records_by_method: dict, path, height_px: int = 600) -> N
 
 def _draw_runs(img, runs: dict, px, goals) -> None:
     """Trajectories and engagements of every method (in its colour), then the numbered goals."""
-    from PIL import ImageDraw
-
     draw = ImageDraw.Draw(img)
     for colour, rec in zip(itertools.cycle(_COLOURS), runs.values()):
         for rep in range(rec["start_pose"].shape[0]):
@@ -462,8 +459,6 @@ def _draw_runs(img, runs: dict, px, goals) -> None:
 
 def _with_legend(img, methods: list):
     """The image with a legend strip below: one colour line per method, and what x means."""
-    from PIL import Image, ImageDraw
-
     legend = Image.new("RGB", (img.width, 14 * len(methods) + 6), (255, 255, 255))
     draw = ImageDraw.Draw(legend)
     for i, (colour, method) in enumerate(zip(itertools.cycle(_COLOURS), methods)):

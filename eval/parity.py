@@ -7,15 +7,15 @@ import time
 import jax
 import numpy as np
 
+from envs import make_env
+from gtrl_jax.runtime import inference
+from train.policies import jax_policy, load_agent
+
 
 def runtime_parity(run_dir, policy_path, observations: int = 8, seed: int = 123,
                    agent: int = 0) -> dict:
     """Max |a_numpy - a_jax| over `observations` env reset observations of the run's world,
     and the numpy runtime's median decision time (ms) on them."""
-    from envs import make_env
-    from gtrl_jax.runtime import inference
-    from train.policies import jax_policy, load_agent
-
     policy = inference.load(policy_path)
     _, cfg, _ = load_agent(run_dir, None, agent)
     twin = jax_policy(run_dir, agent=agent)

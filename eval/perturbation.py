@@ -40,6 +40,7 @@ import numpy as np
 
 from envs.rollout import run_episodes
 from eval import protocol
+from eval.figures import boxplot
 from gtrl_common.errors import GTRLError, check
 from gtrl_jax import distributions, encoders
 from gtrl_jax.attention_perturbation import AttentionPerturbation
@@ -248,8 +249,6 @@ def perturbation_boxplot(results: dict, path, label: str = "") -> Path:
     """PNG boxplot of per-seed success rate (the mean over agents), normal vs each perturbation
     mode (the paper's figure: median line, star = mean), `label` (the policy) in the title;
     atomic write. Returns path."""
-    from eval.figures import boxplot
-
     modes = list(results.get("modes", {}))
     if not modes:
         raise GTRLError("perturbation_boxplot needs perturbation_study results with 'modes'")

@@ -11,7 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.planner import rollout
+from envs.rollout import default_slots
+from envs.views import top_down_map
 from eval import protocol
+from eval.figures import save_figure
 
 
 def evaluate_planner(env, planner, world: str, num_seeds: int = 20, episodes: int = 50,
@@ -23,9 +27,6 @@ def evaluate_planner(env, planner, world: str, num_seeds: int = 20, episodes: in
     Returns the protocol's layout: world, num_seeds, episodes_per_seed, per_seed rows, summary
     (mean/std over seeds), plus unfinished_episodes and the start poses/goals; with keep_paths
     also 'paths': the driven poses (x, y, yaw) of the first keep_paths episodes."""
-    from envs.planner import rollout
-    from envs.rollout import default_slots
-
     keys = protocol.evaluation_keys(world, num_seeds, episodes).reshape(-1, 2)
     max_steps = env.config.max_steps
     # on a CPU a queue of envs (no idle steps after an episode's end) runs the whole set
@@ -61,9 +62,6 @@ def planner_figure(env, planner, res: dict, path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from envs.views import top_down_map
-    from eval.figures import save_figure
 
     world = env.unwrapped.world
     xmin, ymin, xmax, ymax = world.bounds

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.rollout import default_slots, run_episodes
+from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import check
 
 EVAL_SEED_BASE = 1_000_003    # keeps evaluation keys away from training seeds 0, 1, 2, ...
@@ -204,6 +205,5 @@ def json_ready(x):
 
 def write_json(path, payload) -> None:
     """Write `payload` as JSON, atomically (temp file + rename), NaN/inf as null."""
-    from gtrl_common.atomic import write_atomic
     text = json.dumps(json_ready(payload), indent=1)
     write_atomic(path, lambda f: f.write(text.encode()))

@@ -7,6 +7,7 @@ alone and steps/s of the physics alone, for the same N.
 """
 from __future__ import annotations
 
+import ast
 import json
 import math
 import os
@@ -14,7 +15,13 @@ import platform
 import sys
 import time
 import traceback
+from importlib.metadata import version
 
+import jax
+import jax.numpy as jnp
+import mujoco
+
+from envs import AutoReset, make_env, VmapWrapper
 from gtrl_common.errors import GTRLError
 
 
@@ -31,7 +38,6 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def parse_override(text: str) -> tuple[str, object]:
     """'physics_substeps=2' -> ('physics_substeps', 2); values parse as Python literals or stay strings."""
-    import ast
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise GTRLError(f"config overrides look like FIELD=VALUE, got {text!r}")
@@ -43,7 +49,6 @@ def parse_override(text: str) -> tuple[str, object]:
 
 def _timed(fn, args, repeats: int):
     """(first-call seconds incl. compile, best of `repeats` later calls, last output)."""
-    import jax
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
@@ -58,10 +63,6 @@ def _timed(fn, args, repeats: int):
 def measure(world: str, n_envs: int, size: tuple[int, int], raycaster: str, steps: int = 20,
             repeats: int = 3, breakdown: bool = False, seed: int = 0, **config) -> dict:
     """One benchmark row (a dict) for N envs at an image size with one raycaster."""
-    import jax
-    import jax.numpy as jnp
-
-    from envs import AutoReset, VmapWrapper, make_env
     width, height = size
     env = make_env(world, image_width=width, image_height=height, raycaster=raycaster, **config)
     step = VmapWrapper(AutoReset(env)).step
@@ -110,15 +111,11 @@ def measure(world: str, n_envs: int, size: tuple[int, int], raycaster: str, step
 
 def environment_info() -> dict:
     """Device, versions and machine facts to store next to the numbers."""
-    import jax
     info = {"jax": jax.__version__, "python": platform.python_version(),
             "platform": jax.default_backend(), "device": jax.devices()[0].device_kind,
             "device_count": jax.device_count(), "cpu_count": os.cpu_count(),
             "machine": platform.machine(), "processor": platform.processor() or platform.machine()}
     try:
-        import mujoco
-        from envs.mjx_import import mjx  # noqa: F401  (quiet import)
-        from importlib.metadata import version
         info["mujoco"] = mujoco.__version__
         info["mujoco_mjx"] = version("mujoco-mjx")
     except Exception:  # versions are informative only

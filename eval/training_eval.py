@@ -14,16 +14,15 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from envs import make_env
 from eval import protocol
+from gtrl_jax.compile_options import fast_compile_options
+from gtrl_jax.networks import make_networks
 
 
 def fixed_set_evaluator(cfg):
     """params with a leading agent axis -> per agent {"success", "return"} (means over the
     evaluation seeds of cfg.eval_seeds x cfg.eval_episodes episodes)."""
-    from envs import make_env
-    from gtrl_jax.compile_options import fast_compile_options
-    from gtrl_jax.networks import make_networks
-
     env = make_env(cfg.world, cfg.env)
     nets = make_networks(cfg.model, cfg.image_shape)
     options = fast_compile_options(cfg.fast_compile)

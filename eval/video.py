@@ -15,23 +15,29 @@ import math
 import os
 import pathlib
 
+import imageio.v3 as iio
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
+from envs import make_env
+from envs.rollout import run_episodes
+from envs.views import top_down_map
+from eval import protocol
 from gtrl_common.errors import GTRLError
 from gtrl_common.atomic import umask_mode
 from gtrl_jax import encoders
+from gtrl_jax.compile_options import fast_compile_options
+from gtrl_jax.networks import make_networks
 from gtrl_jax.runtime import frame_stack
+from train.policies import load_agent
 
 
 def record_episodes(env, nets, params, keys, max_steps: int,
                     jit_options: dict | None = None) -> list[dict]:
     """Deterministic episodes from `keys` with per-step frame, pose and (GoT/ViT) readout
     attention over the patches (head mean of the last block); one dict per episode."""
-    import jax
-    import jax.numpy as jnp
-
-    from envs.rollout import run_episodes
-
     ch = env.config.channels
     attentive = encoders.get(nets.config.encoder).readout_token(nets.config)
 
@@ -66,9 +72,6 @@ def draw_episodes(world, episodes: list[dict], grid: tuple[int, int], dt: float,
     """RGB frames (uint8 (H, W, 3)) of `episodes` (from `record_episodes`)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from tqdm import tqdm
-
-    from envs.views import top_down_map
 
     xmin, ymin, xmax, ymax = world.bounds
     base_map = np.asarray(top_down_map(world, [], 360, numbers=False))
@@ -127,11 +130,6 @@ def draw_episodes(world, episodes: list[dict], grid: tuple[int, int], dt: float,
 def episode_frames(run_dir, world: str | None = None, episodes: int = 4, agent: int = 0,
                    progress: bool = True) -> list[np.ndarray]:
     """Frames of `episodes` evaluation episodes of agent `agent` of a run's newest checkpoint."""
-    from envs import make_env
-    from eval import protocol
-    from gtrl_jax.networks import make_networks
-    from train.policies import load_agent
-
     if not (isinstance(episodes, int) and episodes >= 1):
         raise GTRLError(f"episodes must be an integer >= 1, got {episodes!r}")
     params, cfg, _ = load_agent(run_dir, None, agent)
@@ -139,7 +137,6 @@ def episode_frames(run_dir, world: str | None = None, episodes: int = 4, agent: 
     env = make_env(world, cfg.env)
     nets = make_networks(cfg.model, cfg.image_shape)
     keys = protocol.evaluation_keys(world, 1, episodes).reshape(-1, 2)
-    from gtrl_jax.compile_options import fast_compile_options
     recorded = record_episodes(env, nets, params, keys, cfg.env.max_steps,
                                fast_compile_options(cfg.fast_compile))
     return draw_episodes(env.world, recorded, cfg.model.grid, cfg.env.dt, progress)
@@ -165,8 +162,6 @@ def check_video_path(path) -> pathlib.Path:
 
 def write_video(frames: list[np.ndarray], path, fps: float = 5.0) -> pathlib.Path:
     """Write frames as a GIF or MP4 (by the suffix), atomically: a temp file, then rename."""
-    import imageio.v3 as iio
-
     path = check_video_path(path)
     suffix = path.suffix.lower()
     if not frames:

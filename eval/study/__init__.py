@@ -18,11 +18,15 @@ Then DIR/report.md, DIR/report.html (self-contained) and DIR/results.json.
 """
 from __future__ import annotations
 
+import os
 import pathlib
+import platform
 import subprocess
 import sys
 import time
 
+from eval.study.core import read_json, release_compiled, StageIncomplete, Study, write_json
+from eval.study.scales import overrides_of, scale as get_scale
 from gtrl_common.errors import GTRLError
 
 STAGE_ORDER = ("methods", "boxplot", "attention", "perturbation", "complexity", "ablation",
@@ -36,8 +40,6 @@ def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
     "report": path}. `overrides` change the scale's sizes ({"total_steps": 20000}; the report
     names them). GTRLError for bad input (unknown stage/scale/setting, another study's folder)."""
     from eval.study import report as report_lib
-    from eval.study.core import StageIncomplete, Study, read_json, release_compiled, write_json
-    from eval.study.scales import overrides_of, scale as get_scale
     from eval.study.stages import STAGES
 
     unknown = sorted(set(stages) - set(STAGES)) + sorted(set(force) - set(STAGES))
@@ -113,9 +115,6 @@ def _git_commit() -> str:
 
 
 def _machine() -> dict:
-    import os
-    import platform
-
     import jax
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",

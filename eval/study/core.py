@@ -16,11 +16,18 @@ Layout of a study folder DIR:
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import pathlib
+import shutil
 import threading
 
+from envs.env_config import legacy_overrides
+from envs.expert import Expert
+from envs.planner import DWAPlanner, PlannerConfig
+from gtrl_common import dataclass_flags
 from gtrl_common.errors import GTRLError
+from train import pretrain as pt, train_config as tc
 
 _COLLECTING = threading.Lock()   # Study.demos: collected by one thread, loaded by all
 
@@ -67,11 +74,9 @@ class Study:
                 saved["sizes"] = {**{k: v for k, v in defaults.items() if k not in saved["sizes"]},
                                   **saved["sizes"]}
                 if isinstance(saved["sizes"].get("env"), dict):   # flat dr_* of older folders
-                    from envs.env_config import legacy_overrides
                     saved["sizes"]["env"] = legacy_overrides(saved["sizes"]["env"])
                 if isinstance(saved["sizes"].get("train"), dict):  # flat actor_lr etc. of older
-                    from train.train_config import legacy_overrides as train_legacy  # folders
-                    saved["sizes"]["train"] = train_legacy(saved["sizes"]["train"])
+                    saved["sizes"]["train"] = tc.legacy_overrides(saved["sizes"]["train"])
                 for settings in (saved, mine):  # how the runs are scheduled and described,
                     settings["sizes"].pop("parallel_methods", None)    # not what they are
                     settings["sizes"].pop("relaxed", None)
@@ -94,7 +99,6 @@ class Study:
     # ---- configs ---------------------------------------------------------------------------
     def base_config(self, **train):
         """The scale's TrainConfig in the study's world (the GoT-SAC method's)."""
-        from train import train_config as tc
         fields = {"world": self.world, "seeds": self.scale.seeds,
                   "total_steps": self.scale.total_steps, "progress": self.progress,
                   **self.scale.train, **train}
@@ -112,8 +116,6 @@ class Study:
 
     def method_config(self, name: str, layout: str | None = None, **model):
         """The TrainConfig of one of METHODS under a critic layout (default: the first)."""
-        from gtrl_common import dataclass_flags
-        from train import train_config as tc
         cfg = self.base_config(seeds=self.seeds_of(name))
         model.setdefault("critic_layout", layout or self.layouts[0])
         cfg = dataclass_flags.replace(cfg, model=dataclass_flags.replace(
@@ -128,7 +130,6 @@ class Study:
 
     def planner(self, env):
         """The DWA baseline (envs/planner.py) with the scale's PlannerConfig overrides."""
-        from envs.planner import DWAPlanner, PlannerConfig
         return DWAPlanner(env, PlannerConfig(**self.scale.planner))
 
     # ---- data and runs -------------------------------------------------------------------
@@ -136,7 +137,6 @@ class Study:
         """The expert demonstrations of the study's world (collected once, also when runs
         training in threads ask for them at the same time)."""
         from envs import make_env
-        from envs.expert import Expert
         from train import demonstrations
 
         folder = self.out / "demos"
@@ -155,13 +155,10 @@ class Study:
 
     def pretrained(self, name: str, kind: str, model_cfg) -> pathlib.Path:
         """Imitation pre-training of `kind` (got/vit/convnet/cil) with `model_cfg`, once."""
-        from train import pretrain as pt
-
         folder = self.out / "pretrain" / name
         policy = folder / ("cil.npz" if kind == "cil" else "policy.npz")
         if not policy.is_file():
             if folder.exists():            # an interrupted pre-training: it is cheap to redo
-                import shutil
                 shutil.rmtree(folder)
             cfg = pt.PretrainConfig(epochs=self.scale.pretrain_epochs,
                                     patience=max(3, self.scale.pretrain_epochs // 8))
@@ -183,8 +180,7 @@ class Study:
             return run_dir
         resume = bool(done)
         if run_dir.exists() and not resume and not run_lib.restartable(run_dir):
-            import shutil               # chunks logged before a kill -9, no checkpoint
-            shutil.rmtree(run_dir)
+            shutil.rmtree(run_dir)          # chunks logged before a kill -9, no checkpoint
         summary = run_lib.train(cfg, run_dir, resume=resume, init_path=None if resume else init_path,
                                 preset=self.scale.preset, deadline=self.deadline)
         if threading.current_thread() is threading.main_thread():
@@ -212,8 +208,6 @@ def release_compiled() -> None:
     of maps per process (vm.max_map_count, 65,530 here: an LLVM "Cannot allocate memory" in the
     demo study's generalisation stage). A program needed again compiles again (or loads from
     the persistent compilation cache)."""
-    import gc
-
     import jax
 
     from eval import protocol
@@ -237,7 +231,6 @@ def _field_defaults(cls) -> dict:
 
 def run_config(run_dir):
     """The TrainConfig of a run folder (its config.json)."""
-    from train import train_config as tc
     saved = read_json(pathlib.Path(run_dir) / "config.json")
     saved.pop("_preset", None)
     return tc.from_dict(saved)

@@ -24,10 +24,14 @@ import math
 
 import numpy as np
 
+from eval.figures import save_figure
+from eval.study import stats
+from eval.study.stats import curve_band
+from train.run_log import read_csv
+
 
 def seed_curves(run_dir) -> dict:
     """{"env_steps" (C,), "episodes" (S, C) cumulative, "success" (S, C), "return" (S, C)}."""
-    from train.run_log import read_csv
     rows = read_csv(f"{run_dir}/metrics_per_seed.csv")
     steps = sorted({r["env_steps"] for r in rows})
     seeds = sorted({int(r["seed"]) for r in rows})
@@ -89,7 +93,6 @@ def efficiency(a: dict, b: dict) -> float:
 def efficiency_ci(a: dict, b: dict) -> dict:
     """Training efficiency of A over B (summaries) with its 95 % CI, in %: stats.compare of the
     per-seed AUCs, kind "ratio" ({"effect", "ci", "p_improvement", ...}, scaled to %)."""
-    from eval.study import stats
     out = stats.compare(a["auc_per_seed"], b["auc_per_seed"], kind="ratio")
     out["effect"] = 100.0 * out["effect"]
     out["ci"] = None if out["ci"] is None else [100.0 * c for c in out["ci"]]
@@ -102,9 +105,6 @@ def curves_figure(curves_by_method: dict, labels: dict, path, title: str) -> Non
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from eval.figures import save_figure
-    from eval.study.stats import curve_band
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.4))
     for i, (name, c) in enumerate(curves_by_method.items()):

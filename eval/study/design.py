@@ -9,6 +9,13 @@ from __future__ import annotations
 
 import math
 
+import jax
+
+from eval.study.core import ENCODER, METHODS
+from gtrl_common import dataclass_flags
+from gtrl_jax.complexity import count_params
+from gtrl_jax.networks import make_networks
+
 CAPACITY_RATIO = 2.0   # every encoder's parameter count within this factor of every other's
 
 
@@ -25,13 +32,6 @@ def encoder_counts(model_cfg, image_shape) -> dict:
     """{"got", "vit", "convnet"} (the study's encoders): {"encoder", "actor" (encoder + head)}
     parameter counts of each encoder kind with this ModelConfig's sizes, for images of
     (H, W, C·K)."""
-    import jax
-
-    from eval.study.core import ENCODER
-    from gtrl_common import dataclass_flags
-    from gtrl_jax.complexity import count_params
-    from gtrl_jax.networks import make_networks
-
     out = {}
     for kind in dict.fromkeys(ENCODER.values()):
         cfg = dataclass_flags.replace(model_cfg, encoder=kind, critic_layout="shared")
@@ -51,12 +51,6 @@ def capacity(counts: dict) -> dict:
 
 def critic_counts(study) -> dict:
     """{layout: {method: critic parameters (its own encoder, if any, + twin Q heads)}}."""
-    import jax
-
-    from eval.study.core import METHODS
-    from gtrl_jax.complexity import count_params
-    from gtrl_jax.networks import make_networks
-
     out = {}
     for layout in study.layouts:
         out[layout] = {}
@@ -70,8 +64,6 @@ def critic_counts(study) -> dict:
 
 def describe(study) -> dict:
     """The scale's design (module docstring) as JSON-ready numbers."""
-    from eval.study.core import ENCODER, METHODS
-
     cfg = study.base_config()
     e, m = cfg.env, cfg.model
     counts = encoder_counts(m, cfg.image_shape)

@@ -11,8 +11,15 @@ import html
 import math
 import pathlib
 
+import numpy as np
+
+from eval.figures import save_figure
+from eval.perturbation import LABELS as RULES
+from eval.study import stats, verdict
 from eval.study.core import LABELS
-from eval.study.design_report import fmt as _f
+from eval.study.curves import efficiency, efficiency_ci
+from eval.study.design_report import design_blocks, fmt as _f, layout_blocks
+from gtrl_common.atomic import write_atomic
 
 
 def _p_text(c: dict) -> str:
@@ -35,7 +42,6 @@ def _ci(x: dict, digits: int = 3) -> str:
 
 
 def _verdict_blocks(results: dict, folder, world: str) -> list:
-    from eval.study import verdict
     header, rows = verdict.table(verdict.claims(results, folder, world))
     return [("h", "Verdict: the paper's claims at this scale"), ("p", verdict.RULE),
             ("table", header, rows)]
@@ -61,8 +67,6 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
                           + f". Its numbers are those of these sizes, not of the {meta['scale']} "
                             f"scale as shipped."))
     if "methods" in results:
-        from eval.study import stats
-        from eval.study.curves import efficiency, efficiency_ci
         r = results["methods"]
         t = r["table"]
 
@@ -96,10 +100,8 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
                              _pct(efficiency(t[a], t[c])), "–", paper])
         b.append(("table", ["training efficiency (AUC ratio − 1)", "ours [95 % CI]",
                             "P(A > B) over seeds [CI]", "paper"], rows))
-    from eval.study.design_report import design_blocks, layout_blocks
     b += design_blocks(meta) + layout_blocks(results.get("methods", {}))
     if "boxplot" in results:
-        from eval.study import stats, verdict
         r = results["boxplot"]
         b += [("h", "2. Success on the fixed evaluation set"),
               ("img", "boxplot/success_boxplot.png", "boxplot"),
@@ -165,8 +167,6 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
         r = results["perturbation"]
         b.append(("h", "4. Attention perturbation"))
         if "policies" in r:
-            from eval.perturbation import LABELS as RULES
-            from eval.study import verdict
             for name, res in r["policies"].items():
                 fire = res["attention"]
                 b += [("img", f"perturbation/perturbation_boxplot_{name}.png",
@@ -246,7 +246,6 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
 def _general_cell(folder, results: dict, world: str, name: str) -> str:
     """A generalisation success: the mean over agents [95 % CI] where the per-agent
     evaluations are kept (the boxplot's for its own set), else the stage's mean."""
-    from eval.study import stats, verdict
     r, sc = results["generalisation"], None
     for stage in ("generalisation", "boxplot"):
         values = verdict.agent_success(folder, stage, name, world)
@@ -310,10 +309,6 @@ def performance_profile_figure(folder, world: str, names) -> bool:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
-    from eval.figures import save_figure
-    from eval.study import stats, verdict
 
     scores = {n: verdict.agent_seed_success(folder, "boxplot", n, world) for n in names}
     scores = {n: np.asarray(v, float) for n, v in scores.items() if v}
@@ -339,7 +334,6 @@ def performance_profile_figure(folder, world: str, names) -> bool:
 def write_report(study, results: dict, meta: dict):
     """Write report.md and report.html into the study folder (with the performance profile
     figure); returns the .md path."""
-    from gtrl_common.atomic import write_atomic
     if "boxplot" in results:
         performance_profile_figure(study.out, meta["world"], list(results["boxplot"]["table"]))
     b = blocks(results, meta, study.scale, study.out)

@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import dataclasses
 
+from eval.study.core import METHODS
 from gtrl_common.errors import GTRLError
+from train.train_config import legacy_overrides
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +98,6 @@ class StudyScale:
     """What this scale relaxes from the paper and why (the report lists it)."""
 
     def __post_init__(self):
-        from eval.study.core import METHODS
         if not self.layouts or len(set(self.layouts)) != len(self.layouts) or \
                 any(l not in ("shared", "separate") for l in self.layouts):
             raise GTRLError(f"study layouts must be distinct values of 'shared' / 'separate', "
@@ -190,7 +191,6 @@ def scale(name: str, overrides: dict | None = None) -> StudyScale:
     `planner.F` set one key of those dicts, F dotted for a nested group such as
     `env.randomization.hue` or `train.sac.actor_lr`; a SAC field's older flat name,
     `train.actor_lr`, is taken as that), GTRLError naming the valid names and fields otherwise."""
-    from train.train_config import legacy_overrides
     if name not in SCALES:
         raise GTRLError(f"unknown study scale {name!r}; choose one of {sorted(SCALES)}")
     base = SCALES[name]

@@ -2,16 +2,32 @@
 are written into the stage's folder). See eval/study/__init__.py for what each reproduces."""
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 import math
+import platform
+import shutil
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from eval.study import curves as curve_lib
+from envs import make_env
+from envs.expert import Expert
+from eval import attention as att, goal_attention as goal_att, loop_navigation as ln, protocol
+from eval.evaluate import evaluate_expert, evaluate_imitation
+from eval.study import curves as curve_lib, design, stats
 from eval.study.core import (LABELS, LAYOUT_LABELS, METHODS, Study, agents, read_json,
-                             release_compiled, write_json)
-from eval.figures import boxplot
-from gtrl_jax.runtime import frame_stack
+                             release_compiled, write_json, policy_file)
+from eval.figures import boxplot, save_figure
+from eval.perturbation import perturbation_boxplot, perturbation_study, RELATIVE, success_matrix
+from eval.planner_eval import evaluate_planner
+from gtrl_common import dataclass_flags
+from gtrl_jax import complexity as cx
+from gtrl_jax.compile_options import fast_compile_options
+from gtrl_jax.networks import make_networks
+from gtrl_jax.runtime import frame_stack, inference
+from train.run_log import read_csv
 
 # The paper's numbers, beside which the study reports its own.
 PAPER = {
@@ -52,7 +68,6 @@ def _in_threads(fn, items: list, workers: int) -> list:
     Study.trained does it after each run; here another thread may still be using them)."""
     if workers <= 1:
         return [fn(item) for item in items]
-    from concurrent.futures import ThreadPoolExecutor
     try:
         with ThreadPoolExecutor(workers) as pool:
             return list(pool.map(fn, items))
@@ -76,8 +91,6 @@ def _method_runs(study: Study) -> list[tuple[str, str]]:
 def _run_record(study: Study, layout: str, name: str, run) -> dict:
     """One run's curves (against env steps and SAC updates), summary, updates per agent and
     the temperature alpha (per seed over the chunks; whether it settled)."""
-    from train.run_log import read_csv
-
     c = curve_lib.seed_curves(run)
     cfg = study.method_config(name, layout)
     updates = _updates_per_chunk(read_csv(f"{run}/metrics.csv"), cfg)
@@ -103,7 +116,6 @@ def _updates_per_chunk(rows: list[dict], cfg) -> np.ndarray:
 
 def _per_seed_column(run, key: str, curves: dict) -> np.ndarray:
     """(S, C) of one column of metrics_per_seed.csv, on the grid of `curves`."""
-    from train.run_log import read_csv
     rows = read_csv(f"{run}/metrics_per_seed.csv")
     steps = list(curves["env_steps"])
     seeds = sorted({int(r["seed"]) for r in rows})
@@ -135,8 +147,6 @@ def methods(study: Study) -> dict:
     the scale, the same env steps each. `table`, `curves`, `runs` and `efficiency` are the
     first layout's (the one the later stages read); `by_layout[layout][method]` holds every
     run's record (_run_record), `efficiency_by_layout` the efficiencies per layout."""
-    from eval.study import design
-
     pairs = _method_runs(study)
     runs = dict(zip(pairs, _in_threads(lambda p: study.method_run(p[1], p[0]), pairs,
                                        _workers(study, len(pairs)))))
@@ -181,8 +191,6 @@ def _updates_figure(by_layout: dict, path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from eval.figures import save_figure
-
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for j, (layout, records) in enumerate(by_layout.items()):
         for i, (name, r) in enumerate(records.items()):
@@ -209,11 +217,6 @@ def _updates_figure(by_layout: dict, path, title: str) -> None:
 def _evaluate_agents(run, world: str, seeds: int, episodes: int) -> list[dict]:
     """Every agent of a finished run (its exported policies: no checkpoint needed) on
     `world`'s fixed evaluation set, one protocol result each."""
-    from envs import make_env
-    from eval import protocol
-    from gtrl_jax.compile_options import fast_compile_options
-    from gtrl_jax.networks import make_networks
-
     run_agents = agents(run)
     cfg = run_agents[0][1]
     env = make_env(world, cfg.env)
@@ -240,11 +243,6 @@ def _evaluate_methods(study: Study, world: str, seeds: int, episodes: int, d,
     {name: [result per agent]}, a method under a further layout as `<layout>_<name>`. Each
     one's result is kept in d/eval_<name>_<world>.json, so a stopped stage re-uses what it
     finished."""
-    from envs import make_env
-    from envs.expert import Expert
-    from eval.evaluate import evaluate_expert, evaluate_imitation
-    from gtrl_common import dataclass_flags
-
     def kept(name, compute):
         path = d / f"eval_{name}_{_tag(world)}.json"
         if path.is_file():
@@ -282,7 +280,6 @@ def _evaluate_methods(study: Study, world: str, seeds: int, episodes: int, d,
 
 def _planner_result(study: Study, env, world, seeds, episodes):
     """The classical planner baseline (DWA on a local costmap) on the same set."""
-    from eval.planner_eval import evaluate_planner
     return evaluate_planner(env, study.planner(env), world, seeds, episodes,
                             jit_options=study.jit_options)
 
@@ -348,12 +345,6 @@ def attention(study: Study) -> dict:
     the readout attention (head-averaged map, per head, head mean) and its goal sensitivity
     (eval/goal_attention.py) over the frames of fixed evaluation episodes, for every agent of
     GoT-SAC, ViT-SAC and GTRL."""
-    from envs import make_env
-    from eval import goal_attention as goal_att
-    from eval import protocol
-    from eval.study import stats
-    from gtrl_jax.networks import make_networks
-
     d = study.stage_dir("attention")
     out = {"definition": ("readout attention: row 0 (goal token / class token) of the last "
                           "block over the patch keys (key 0 dropped), renormalised; 'map' = "
@@ -405,12 +396,6 @@ def attention(study: Study) -> dict:
 def _attention_scenes(study: Study, env, nets, params, cfg, path) -> list[dict]:
     """The fixed scenes' readout / rollout / flow figure (one row per map) of one agent;
     returns the per-scene readout rows (per block and head)."""
-    import jax
-    import jax.numpy as jnp
-
-    from eval import attention as att
-    from eval import protocol
-
     jit = study.jit_options
     encode = jax.jit(lambda p, o: nets.encode(p, o, return_attention=True), **jit)
     # one compiled reset for every scene (op by op, a reset is hundreds of tiny programs)
@@ -453,10 +438,6 @@ def perturbation(study: Study) -> dict:
     (eval/perturbation.py): the paper's absolute rules (weights > 0.995) and the relative one
     (the readout row's largest weight x 10 %), how often each fires, and the paired success
     drop per policy with its 95 % CI."""
-    from envs import make_env
-    from eval.perturbation import RELATIVE, perturbation_boxplot, perturbation_study, success_matrix
-    from eval.study import stats
-
     d = study.stage_dir("perturbation")
     modes = tuple(dict.fromkeys((*study.scale.perturb_modes, RELATIVE)))
     programs, policies = {}, {}
@@ -481,16 +462,6 @@ def perturbation(study: Study) -> dict:
 def complexity(study: Study) -> dict:
     """MACs, XLA FLOPs, parameters, inference time (JAX batch 1 on this machine's default
     device; the numpy runtime on one CPU thread) and training wall time per 100 k env steps."""
-    import platform
-
-    import jax
-
-    from gtrl_jax import complexity as cx
-    from gtrl_jax.runtime import inference
-    from gtrl_jax.networks import make_networks
-    from eval.study.core import policy_file
-    from train.run_log import read_csv
-
     d = study.stage_dir("complexity")
     dev = jax.devices()[0]
     out = {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
@@ -507,8 +478,7 @@ def complexity(study: Study) -> dict:
         obs = {"image": image, "goal": np.array([[0.4, 0.1]], np.float32)}
         act = jax.jit(nets.deterministic_action)
         jax_ms = _median_ms(lambda: jax.block_until_ready(act(params, obs)), study.scale.timing_calls)
-        import shutil                  # the run's exported policy (no checkpoint needed)
-        shutil.copyfile(policy_file(run, 0), d / f"{name}.npz")
+        shutil.copyfile(policy_file(run, 0), d / f"{name}.npz")  # the run's exported policy
         policy = inference.load(d / f"{name}.npz")
         numpy_ms = _median_ms(lambda: policy.act_normalized(image[0], obs["goal"][0]),
                               study.scale.timing_calls)
@@ -541,9 +511,6 @@ def _median_ms(fn, calls: int) -> float:
 def ablation(study: Study) -> dict:
     """GTRL curves for every heads x blocks combination, one seed each (each shape its own
     program: one after another, or `parallel_methods` at a time in threads)."""
-    from gtrl_common import dataclass_flags
-    from gtrl_jax import complexity as cx
-
     s = study.scale
     gtrl = study.method_config("gtrl")
     combos = [(heads, blocks) for blocks in s.ablation_blocks for heads in s.ablation_heads]
@@ -605,12 +572,6 @@ def loop(study: Study) -> dict:
     """The four-goal loop in the office (the paper's real-robot table), per method and for the
     DWA planner: distance, time, success within a minute and engagements per goal
     (eval/loop_navigation.py)."""
-    import jax
-
-    from envs import make_env
-    from eval import loop_navigation as ln
-    from gtrl_jax.networks import make_networks
-
     world = "office"
     route = ln.LOOP_ROUTES[world]
     summaries, records, runners = {}, {}, {}

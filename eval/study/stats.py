@@ -35,8 +35,12 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 
+from arch.bootstrap import IIDBootstrap
 import numpy as np
+from rliable import library, metrics
+from scipy.stats import spearmanr
 
 CONFIDENCE = 0.95
 REPS = 2_000            # bootstrap replications (rliable's default for performance profiles;
@@ -69,14 +73,11 @@ def _ci(arr) -> list[float]:
 
 def iqm(values) -> float:
     """rliable's interquartile mean (25 % trimmed mean) of one sample."""
-    from rliable import metrics
     return float(metrics.aggregate_iqm(np.asarray(values, np.float64).reshape(-1, 1)))
 
 
 def interval(values, aggregate: str = "mean", reps: int = REPS, seed: int = SEED) -> dict:
     """{"value", "ci" ([lo, hi] or None), "n"} of the mean / IQM of per-run `values`."""
-    from rliable import library, metrics
-
     v = _clean(values)
     func = {"mean": lambda x: np.array([np.mean(x)]),
             "iqm": lambda x: np.array([metrics.aggregate_iqm(x)])}[aggregate]
@@ -104,8 +105,6 @@ def compare(a, b, kind: str = "difference", reps: int = REPS, seed: int = SEED) 
     {"effect", "ci", "n": [n_a, n_b], "kind", "p_improvement", "p_improvement_ci"}.
     A ratio is reported as a fraction (0.5 = +50 %); bootstrap replicates where B's mean is 0
     are dropped (NaN), and the CI is None when more than 5 % of them are."""
-    from rliable import library, metrics
-
     a, b = _clean(a), _clean(b)
     out = {"kind": kind, "n": [int(a.size), int(b.size)], "effect": math.nan, "ci": None,
            "p_improvement": math.nan, "p_improvement_ci": None}
@@ -145,8 +144,6 @@ def paired(a, b, reps: int = REPS, seed: int = SEED) -> dict:
     """Mean of the paired differences a - b: (n,) or (n, strata) arrays of the same shape
     (rows = the paired units, e.g. evaluation seeds; strata = e.g. agents, each resampled on
     its own rows). {"effect", "ci", "n" (rows), "strata"}; rows with a NaN are dropped."""
-    from rliable import library
-
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.shape != b.shape:
         raise ValueError(f"paired samples need one shape, got {a.shape} and {b.shape}")
@@ -168,8 +165,6 @@ def curve_band(values, reps: int = REPS, seed: int = SEED) -> tuple[np.ndarray, 
     per point (rliable's StratifiedBootstrap, points = strata). NaN points (no episode ended
     there) are left out of the means, and a resample of NaNs only out of the percentiles; with
     one seed the band is the curve."""
-    from rliable import library
-
     v = np.asarray(values, np.float64)
     with _quiet_nan_mean():
         mean = np.nanmean(v, axis=0)
@@ -184,7 +179,6 @@ def curve_band(values, reps: int = REPS, seed: int = SEED) -> tuple[np.ndarray, 
 
 @contextlib.contextmanager
 def _quiet_nan_mean():
-    import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         yield
@@ -194,7 +188,6 @@ def performance_profile(scores: dict, taus, reps: int = REPS, seed: int = SEED) 
     """rliable's performance profile (score distribution): per name, the fraction of its
     (run, task) scores above each tau, with 95 % CIs (runs resampled per task).
     scores: {name: (runs, tasks) array}; returns {name: {"profile" (K,), "ci" (2, K)}}."""
-    from rliable import library
     taus = np.asarray(taus, np.float64)
     with _seeded(seed):
         profiles, cis = library.create_performance_profile(
@@ -205,9 +198,6 @@ def performance_profile(scores: dict, taus, reps: int = REPS, seed: int = SEED) 
 def rank_correlation(x, y, reps: int = REPS, seed: int = SEED) -> dict:
     """Spearman's rho of paired (x, y) with a bootstrap CI (pairs resampled together);
     {"effect", "ci", "n"}; no CI below 4 pairs or where resamples are constant."""
-    from arch.bootstrap import IIDBootstrap
-    from scipy.stats import spearmanr
-
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     ok = np.isfinite(x) & np.isfinite(y)
     x, y = x[ok], y[ok]

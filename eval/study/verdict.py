@@ -23,8 +23,11 @@ import json
 import math
 import pathlib
 
+from eval.perturbation import LABELS as RULES
 from eval.study import stats
 from eval.study.core import LABELS
+from eval.study.curves import efficiency_ci
+from eval.study.stages import _tag, PAPER
 
 BASELINES = ("got_sac", "vit_sac", "convnet_sac", "cil")     # GTRL's rivals in the paper's boxplot
 
@@ -64,7 +67,6 @@ def _efficiency(results, a, b, claim, paper):
     table = results["methods"]["table"]
     if "auc_per_seed" not in table[a] or "auc_per_seed" not in table[b]:
         return _row(claim, paper, stats.INCONCLUSIVE, note="per-seed AUCs not recorded")
-    from eval.study.curves import efficiency_ci
     c = efficiency_ci(table[a], table[b])
     note = f"P({LABELS[a]} > {LABELS[b]}) = {_p(c)}"
     if c["ci"] is None and min(c["n"]) >= 1 and max(c["n"]) >= 2:
@@ -84,7 +86,6 @@ def _p(c) -> str:
 def agent_success(folder, stage: str, name: str, world: str):
     """Per-agent success over the fixed evaluation set from a stage's kept evaluations
     (DIR/<stage>/eval_<name>_<world>.json), or None where it is not there."""
-    from eval.study.stages import _tag
     if folder is None:
         return None
     path = pathlib.Path(folder) / stage / f"eval_{name}_{_tag(world)}.json"
@@ -96,7 +97,6 @@ def agent_success(folder, stage: str, name: str, world: str):
 
 def agent_seed_success(folder, stage: str, name: str, world: str):
     """(agents, evaluation seeds) success rates from a stage's kept evaluations, or None."""
-    from eval.study.stages import _tag
     if folder is None:
         return None
     path = pathlib.Path(folder) / stage / f"eval_{name}_{_tag(world)}.json"
@@ -148,7 +148,6 @@ def _sparsity(results, index: str):
     greater = index == "gini"
     claim = (f"GoT's attention is sparser than ViT's: "
              f"{'Gini higher' if greater else 'Shannon-Wiener lower'}")
-    from eval.study.stages import PAPER
     paper_v = [sum(PAPER[index][m]) / len(PAPER[index][m]) for m in ("got_sac", "vit_sac")]
     paper = f"GoT-SAC {paper_v[0]:.3f} vs ViT-SAC {paper_v[1]:.3f} ({paper_v[0] - paper_v[1]:+.3f})"
     if "attention" not in results:
@@ -179,7 +178,6 @@ def _perturbation(results):
     if "policies" not in r:
         return [_row(claim, paper, stats.INCONCLUSIVE, note="an older perturbation result "
                      "(one agent, no paired drop); run the stage again (--force perturbation)")]
-    from eval.perturbation import LABELS as RULES
     rows = []
     for name, res in r["policies"].items():
         fire = res["attention"]
