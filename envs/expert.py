@@ -40,7 +40,7 @@ from gtrl_jax.runtime import frame_stack
 
 def _jax():
     """(jax, jax.numpy), imported on first use: `gtrl --help` builds ExpertConfig's flags without jax."""
-    import jax
+    import jax  # start-up: gtrl --help imports this module
     import jax.numpy as jnp
     return jax, jnp
 
@@ -90,7 +90,7 @@ class ExpertConfig:
 
 def cell_costs(world, env_cfg, cfg: ExpertConfig):
     """Host-side (ny, nx) float32 traversal cost per cell and the grid it lives on."""
-    from envs.collision import footprint_circumradius
+    from envs.collision import footprint_circumradius  # start-up: gtrl --help imports this module
     from envs.occupancy import occupancy_grid
 
     grid = occupancy_grid(world, cfg.resolution)
@@ -191,7 +191,7 @@ class Expert:
     def nominal(self, field, pose, goal_xy):
         """Pure-pursuit (v, omega) towards the carrot."""
         jax, jnp = _jax()
-        from envs.reward import wrap_angle
+        from envs.reward import wrap_angle  # start-up: gtrl --help imports this module
 
         env_cfg = self.env.config
         target = self.carrot(field, pose, goal_xy)
@@ -220,6 +220,7 @@ class Expert:
         def clearance(p):
             if peds is None:
                 return self.env.clearance(p)
+            # start-up: gtrl --help imports this module
             from envs.pedestrians import footprint_clearance
             to_peds = footprint_clearance(peds["xy"], p, c.footprint_length, c.footprint_width,
                                           c.pedestrian_radius)
@@ -263,7 +264,7 @@ class Expert:
 
     def pedestrians_ahead(self, peds):
         """The pedestrians one step on, each walking straight at its speed towards its waypoint."""
-        from envs.pedestrians import walk_on
+        from envs.pedestrians import walk_on  # start-up: gtrl --help imports this module
         return {**peds, "xy": walk_on(peds, self.env.config.dt)[0]}
 
     def action(self, field, pose, goal_xy, peds=None):
@@ -291,7 +292,7 @@ def rollout(env, expert: Expert, keys, max_steps: int, noise_std: float = 0.0, r
     and 'active' (the step belongs to the episode). `slots`: see envs.rollout.run_episodes
     (all at once by default: the goal field each episode starts with costs more than its steps)."""
     jax, _ = _jax()
-    from envs.rollout import run_episodes
+    from envs.rollout import run_episodes  # start-up: gtrl --help imports this module
 
     env = env.unwrapped
     ch = env.config.channels

@@ -18,7 +18,7 @@ _PROBE_LINES = ("Failed to import warp:", "Failed to import mujoco_warp:")
 def _quiet_import():
     captured = io.StringIO()
     with contextlib.redirect_stdout(captured):
-        from mujoco import mjx as module
+        from mujoco import mjx as module  # quiet: mjx's probe messages filtered
     for line in captured.getvalue().splitlines():
         if not line.startswith(_PROBE_LINES):
             print(line, file=sys.stdout)

@@ -67,7 +67,7 @@ _FIELD_MOVES = tuple((dj, di) for dj in range(-2, 3) for di in range(-2, 3)
 
 def _jax():
     """(jax, jax.numpy), imported on first use: `gtrl --help` builds PlannerConfig's flags without jax."""
-    import jax
+    import jax  # start-up: gtrl --help imports this module
     import jax.numpy as jnp
     return jax, jnp
 
@@ -231,7 +231,7 @@ class DWAPlanner:
 
     def __init__(self, env, cfg: PlannerConfig | None = None):
         jax, jnp = _jax()
-        from envs.raycast import analytic_scene
+        from envs.raycast import analytic_scene  # start-up: gtrl --help imports this module
 
         cfg = cfg or PlannerConfig()
         if not isinstance(cfg, PlannerConfig):
@@ -302,7 +302,7 @@ class DWAPlanner:
         """(ranges (B,) float32, valid (B,) bool) of one noisy scan from pose (x, y, yaw); invalid
         beams (no return within [min, max] range) hold laser_max_range."""
         jax, jnp = _jax()
-        from envs.raycast import cast_analytic
+        from envs.raycast import cast_analytic  # start-up: gtrl --help imports this module
 
         cfg = self.cfg
         pose = jnp.asarray(pose, jnp.float32)
@@ -518,7 +518,7 @@ class DWAPlanner:
     def dwa(self, lmap: LocalMap, goal_rel, v0, omega0):
         """Best sample of the dynamic window: ((v, omega), any admissible, info dict)."""
         jax, jnp = _jax()
-        from envs.reward import wrap_angle
+        from envs.reward import wrap_angle  # start-up: gtrl --help imports this module
 
         cfg, ec = self.cfg, self.env.config
         vw = self.samples(v0, omega0)
@@ -685,7 +685,7 @@ def rollout(env, planner: DWAPlanner, keys, max_steps: int, record_poses: bool =
     laser noise of step t comes from fold_in(fold_in(key, 0x1A5E), t). `slots`: see
     envs.rollout.run_episodes (without record_poses)."""
     jax, _ = _jax()
-    from envs.rollout import run_episodes
+    from envs.rollout import run_episodes  # start-up: gtrl --help imports this module
 
     env = env.unwrapped
 

@@ -261,7 +261,7 @@ def _draw_goal(ax, goal) -> None:
 
 def _outline_patch(ax, query_patch: int, grid: tuple[int, int], shape: tuple[int, int]) -> None:
     """Red square around patch `query_patch` (row-major) on an image of (H, W) pixels."""
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Rectangle  # start-up: matplotlib only when plotting
 
     rows, cols = grid
     if not 0 <= query_patch < rows * cols:
@@ -286,7 +286,7 @@ def attention_figure(image_rgb, goal, patch_values, grid: tuple[int, int],
     to draw into (one row of `save_attention_grid`); None makes a new Figure (no pyplot).
     Returns the matplotlib Figure.
     """
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # start-up: matplotlib only when plotting
 
     image = np.asarray(image_rgb)
     if image.ndim != 3 or image.shape[-1] != 3:
@@ -318,7 +318,7 @@ def save_attention_grid(rows: Sequence[dict], path) -> Path:
 
     rows: dicts with keys image, goal, values, grid and optional query_patch, title (the
     arguments of `attention_figure`). Returns the path written."""
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # start-up: matplotlib only when plotting
 
     if not rows:
         raise ValueError("save_attention_grid needs at least one row")

@@ -20,9 +20,9 @@ def save_figure(fig, path, dpi: int = 110) -> pathlib.Path:
 def boxplot(groups: dict, path, ylabel: str, title: str) -> pathlib.Path:
     """The paper's success boxplot: one box per group (values: per-seed rates), the median as a
     black line, the mean as a star, outliers as hollow circles."""
-    import matplotlib
+    import matplotlib  # start-up: matplotlib only when plotting
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # start-up: matplotlib only when plotting
 
     names = list(groups)
     data = [np.asarray(groups[n], float)[np.isfinite(groups[n])] for n in names]

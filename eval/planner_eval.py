@@ -59,9 +59,9 @@ def planner_figure(env, planner, res: dict, path) -> None:
     red collision, orange time-out; a dot at the start, a circle of the goal radius at the
     goal); right, what the planner sees at the first episode's start: its local costmap
     (move_base's costs, 0-254), this scan's end points and the goal direction."""
-    import matplotlib
+    import matplotlib  # start-up: matplotlib only when plotting
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # start-up: matplotlib only when plotting
 
     world = env.unwrapped.world
     xmin, ymin, xmax, ymax = world.bounds

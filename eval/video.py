@@ -70,6 +70,7 @@ OUTCOMES = {0: "unfinished", 1: "goal reached", 2: "collision", 3: "time-out"}
 def draw_episodes(world, episodes: list[dict], grid: tuple[int, int], dt: float,
                   progress: bool = True) -> list[np.ndarray]:
     """RGB frames (uint8 (H, W, 3)) of `episodes` (from `record_episodes`)."""
+    # start-up: matplotlib only when plotting
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -153,7 +154,7 @@ def check_video_path(path) -> pathlib.Path:
         raise GTRLError(f"output folder {path.parent} does not exist; create it first")
     if suffix == ".mp4":
         try:
-            import imageio_ffmpeg  # noqa: F401
+            import imageio_ffmpeg  # noqa: F401  # optional: the video extra
         except ImportError:
             raise GTRLError("writing .mp4 needs the imageio-ffmpeg package (pip install "
                             "'gtrl-jax[video]'); or write a .gif") from None

@@ -141,7 +141,7 @@ class AttentionPerturbation:
 
     def __call__(self, attention, xp: Any = None):
         """Perturbed (..., T, T) attention (query axis -2), with jax.numpy unless told."""
-        if xp is None:      # imported here: numpy users (eval/attention.py) need no jax
+        if xp is None:      # start-up: numpy users (eval/attention.py) need no jax
             import jax.numpy as xp
         rule = lambda a: perturb_attention(a, self.threshold, self.mode, self.factor, k=self.k,
                                            xp=xp)

@@ -110,15 +110,15 @@ def env_config_of(demos):
 def make_policy(kind: str, model_cfg: ModelConfig, image_shape):
     """(object with init/deterministic_action, names of the trained parameter groups)."""
     if kind == CIL:
-        from gtrl_jax.cil import CILPolicy
+        from gtrl_jax.cil import CILPolicy  # start-up: gtrl --help imports this module
         return CILPolicy(model_cfg, tuple(image_shape)), ("cil",)
-    from gtrl_jax.networks import make_networks
+    from gtrl_jax.networks import make_networks  # start-up: gtrl --help imports this module
     return make_networks(model_cfg, image_shape), ("encoder", "actor")
 
 
 def _batch_obs(frames, stack_idx, goal, idx):
     """On-device observation dict of steps idx: stacks rebuilt from per-step frames."""
-    import jax.numpy as jnp
+    import jax.numpy as jnp  # start-up: gtrl --help imports this module
 
     image = frame_stack.from_frames(frames[stack_idx[idx]], jnp)   # frames (B, K, H, W, C)
     return {"image": image, "goal": goal[idx]}
@@ -127,11 +127,11 @@ def _batch_obs(frames, stack_idx, goal, idx):
 def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: str = "got",
              log=print) -> dict:
     """Train, write the outputs (see the module docstring) and return the summary dict."""
-    import jax
+    import jax  # start-up: gtrl --help imports this module
     import jax.numpy as jnp
     import optax
 
-    from gtrl_jax.networks import jit_once
+    from gtrl_jax.networks import jit_once  # start-up: gtrl --help imports this module
     from train import demonstrations
 
     if kind not in kinds():
@@ -218,11 +218,11 @@ def pretrain(demos, model_cfg: ModelConfig, cfg: PretrainConfig, out_dir, kind: 
     out.mkdir(parents=True, exist_ok=True)
     _write_curve(out, rows)
     if kind == CIL:
-        from gtrl_jax import cil
+        from gtrl_jax import cil  # start-up: gtrl --help imports this module
         policy_path = out / "cil.npz"
         cil.save(best_params, model_cfg, policy_path, env_cfg)
     else:
-        from gtrl_jax.export import export_policy
+        from gtrl_jax.export import export_policy  # start-up: gtrl --help imports this module
         policy_path = out / "policy.npz"
         export_policy(best_params, model_cfg, policy_path, env_cfg, source=f"gtrl pretrain "
                       f"{kind} (demos {demos.manifest.get('world')}, best epoch {best_epoch})")
@@ -256,9 +256,9 @@ def _write_curve(out: pathlib.Path, rows: list[dict]) -> None:
         w = csv.DictWriter(f, fieldnames=["epoch", "train_rmse", "val_rmse"])
         w.writeheader()
         w.writerows(rows)
-    import matplotlib
+    import matplotlib  # start-up: matplotlib only when plotting
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # start-up: matplotlib only when plotting
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ep = [r["epoch"] for r in rows]

@@ -267,7 +267,7 @@ class RunLogger:
         _rewrite_upto(self.csv, COLUMNS, start_chunk - 1)
         _rewrite_upto(self.seed_csv, SEED_COLUMNS, start_chunk - 1)
         if tensorboard:
-            from tensorboardX import SummaryWriter
+            from tensorboardX import SummaryWriter  # start-up: tensorboardX only with --tensorboard
             self._tb = SummaryWriter(str(self.dir / "tb"))
         # the bar appears after the first chunk, not at 0 % with a compile-time ETA
         self._bar_args = dict(total=total_steps, initial=start_steps) if progress else None
@@ -337,9 +337,9 @@ class RunLogger:
 def plot_learning_curve(seed_csv, png_path, groups=None) -> None:
     """Episode return and success rate vs env steps: mean over seeds ± one std; `groups`
     ([(label, seed indices)], sweep_groups): one line and band per group."""
-    import matplotlib
+    import matplotlib  # start-up: matplotlib only when plotting
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # start-up: matplotlib only when plotting
 
     rows = read_csv(seed_csv)
     if not rows:

@@ -288,7 +288,7 @@ def run_ray(spec: SweepSpec, out, grid: list[Trial], address: str | None = None,
     on the cluster's resources; joins a running Ray (ray.init() done, or `address`, e.g.
     "auto"), else starts one on this machine."""
     try:
-        import ray
+        import ray  # optional: the cluster extra
     except ImportError:
         raise GTRLError("--backend ray needs Ray: pip install 'gtrl-jax[cluster]' (or run "
                         "without --backend ray: the trials then run one after another "

@@ -39,7 +39,7 @@ def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
     """Run (or continue) the study; returns {"done": [...], "incomplete": stage or None,
     "report": path}. `overrides` change the scale's sizes ({"total_steps": 20000}; the report
     names them). GTRLError for bad input (unknown stage/scale/setting, another study's folder)."""
-    from eval.study import report as report_lib
+    from eval.study import report as report_lib  # start-up: gtrl --help imports this module
     from eval.study.stages import STAGES
 
     unknown = sorted(set(stages) - set(STAGES)) + sorted(set(force) - set(STAGES))
@@ -78,7 +78,7 @@ def run_study(scale: str, out, stages=STAGE_ORDER, world: str = "lab", force=(),
         done.append(stage)
     results = {s: read_json(study.out / s / "result.json") for s in STAGE_ORDER
                if (study.out / s / "result.json").is_file()}
-    from eval.study import design
+    from eval.study import design  # start-up: gtrl --help imports this module
     meta = {"command": _command_line(), "commit": _git_commit(), "machine": _machine(),
             "scale": scale, "world": world, "overrides": overrides_of(study.scale),
             "design": design.describe(study)}
@@ -115,7 +115,7 @@ def _git_commit() -> str:
 
 
 def _machine() -> dict:
-    import jax
+    import jax  # start-up: gtrl --help imports this module
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
             "devices": jax.device_count(), "cpu": platform.processor() or platform.machine(),

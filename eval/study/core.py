@@ -125,6 +125,7 @@ class Study:
     @property
     def jit_options(self) -> dict:
         """jax.jit options of the study's evaluations: the preset's fast compile (smoke)."""
+        # start-up: gtrl --help imports this module
         from gtrl_jax.compile_options import fast_compile_options
         return fast_compile_options(self.base_config().fast_compile)
 
@@ -136,7 +137,7 @@ class Study:
     def demos(self):
         """The expert demonstrations of the study's world (collected once, also when runs
         training in threads ask for them at the same time)."""
-        from envs import make_env
+        from envs import make_env  # start-up: gtrl --help imports this module
         from train import demonstrations
 
         folder = self.out / "demos"
@@ -168,7 +169,7 @@ class Study:
     def trained(self, name: str, cfg, init_path=None) -> pathlib.Path:
         """The run folder of `name`, trained to cfg.total_steps (resumed where it stopped).
         Raises StageIncomplete when the study's time budget ran out first."""
-        from train import run as run_lib
+        from train import run as run_lib  # start-up: gtrl --help imports this module
         from train.checkpoint import finished_checkpoints
 
         run_dir = self.out / "runs" / name
@@ -208,9 +209,9 @@ def release_compiled() -> None:
     of maps per process (vm.max_map_count, 65,530 here: an LLVM "Cannot allocate memory" in the
     demo study's generalisation stage). A program needed again compiles again (or loads from
     the persistent compilation cache)."""
-    import jax
+    import jax  # start-up: gtrl --help imports this module
 
-    from eval import protocol
+    from eval import protocol  # start-up: gtrl --help imports this module
     from train import loop
     loop.clear_programs()
     protocol.clear_runners()
@@ -240,9 +241,9 @@ def export_policies(run_dir) -> dict:
     """Every agent of a finished run's newest checkpoint as RUN/policies/agent_<i>.npz (the
     actor: encoder + head, what the stages after training and a robot need), then
     RUN/policies/manifest.json (written last: its presence means all files are there)."""
-    import jax
+    import jax  # start-up: gtrl --help imports this module
 
-    from gtrl_jax.export import export_policy
+    from gtrl_jax.export import export_policy  # start-up: gtrl --help imports this module
     from train.policies import load_agents
 
     params, cfg, meta = load_agents(run_dir, None)     # one restore for all agents
@@ -278,17 +279,17 @@ def exported(run_dir, cfg=None) -> bool:
 def agents(run_dir) -> list[tuple[dict, object]]:
     """[(params, TrainConfig)] of every agent of a run: its exported policies (params =
     {"encoder", "actor"}) when the run finished, else its newest checkpoint's full params."""
-    import jax
+    import jax  # start-up: gtrl --help imports this module
 
     if exported(run_dir):
-        from gtrl_jax.networks import make_networks
+        from gtrl_jax.networks import make_networks  # start-up: gtrl --help imports this module
         from train.policies import load_pretrained
         cfg = run_config(run_dir)
         template = jax.eval_shape(make_networks(cfg.model, cfg.image_shape).init,
                                   jax.random.PRNGKey(0))
         return [(load_pretrained(pathlib.Path(run_dir) / POLICIES / f"agent_{a}.npz", cfg.model,
                                  cfg.env, template), cfg) for a in range(cfg.seeds)]
-    from train.policies import load_agents
+    from train.policies import load_agents  # start-up: gtrl --help imports this module
     params, cfg, _ = load_agents(run_dir, None)         # one restore for all agents
     return [(jax.tree_util.tree_map(lambda x, a=a: x[a], params), cfg) for a in range(cfg.seeds)]
 
@@ -302,6 +303,7 @@ def policy_file(run_dir, agent: int = 0) -> pathlib.Path:
 
 def write_json(path, obj) -> None:
     """Atomic JSON with NaN/inf as null."""
+    # start-up: gtrl --help imports this module
     from eval.protocol import write_json as protocol_json
     protocol_json(path, obj)
 

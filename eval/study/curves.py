@@ -102,9 +102,9 @@ def efficiency_ci(a: dict, b: dict) -> dict:
 def curves_figure(curves_by_method: dict, labels: dict, path, title: str) -> None:
     """2 x 2 figure: success and return vs env steps and vs episodes, the mean over seeds and
     its 95 % bootstrap CI band (stats.curve_band)."""
-    import matplotlib
+    import matplotlib  # start-up: matplotlib only when plotting
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # start-up: matplotlib only when plotting
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.4))
     for i, (name, c) in enumerate(curves_by_method.items()):

@@ -306,9 +306,9 @@ def performance_profile_figure(folder, world: str, names) -> bool:
     """rliable's performance profile of the boxplot's policies (the fraction of (agent,
     evaluation seed) success rates above each tau, 95 % CI bands) into DIR/PROFILE, from the
     boxplot's kept per-agent evaluations; False when there are none."""
-    import matplotlib
+    import matplotlib  # start-up: matplotlib only when plotting
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # start-up: matplotlib only when plotting
 
     scores = {n: verdict.agent_seed_success(folder, "boxplot", n, world) for n in names}
     scores = {n: np.asarray(v, float) for n, v in scores.items() if v}

@@ -187,9 +187,9 @@ def methods(study: Study) -> dict:
 def _updates_figure(by_layout: dict, path, title: str) -> None:
     """Seed-mean success and seed-median alpha against SAC updates per agent, one line per
     method and layout (solid: the first layout, dashed: the second, ...)."""
-    import matplotlib
+    import matplotlib  # start-up: matplotlib only when plotting
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # start-up: matplotlib only when plotting
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for j, (layout, records) in enumerate(by_layout.items()):

@@ -48,10 +48,10 @@ __all__ = ["Encoder", "register", "get", "find", "names", "sincos_posemb", *_FLA
 
 def __getattr__(name: str):
     if name in _FLAX_NAMES:
-        from gtrl_jax.encoders import flax_layers
+        from gtrl_jax.encoders import flax_layers  # robot: numpy-only at import
         return getattr(flax_layers, name)
     encoder = registry.by_module_name(name)
     if encoder is not None:       # GoT, ViT, ConvNet and any registered encoder's module
-        from gtrl_jax.encoders import flax_layers
+        from gtrl_jax.encoders import flax_layers  # robot: numpy-only at import
         return flax_layers.module_class(encoder.name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -48,10 +48,10 @@ def check(cfg, image_shape=None) -> None:
 
 def flax_forward(module, obs, return_attention: bool = False):
     """The Flax ConvNet (`module`: its cfg and image_shape)."""
-    import flax.linen as nn
+    import flax.linen as nn  # robot: numpy-only at import
     import jax.numpy as jnp
 
-    from gtrl_common.errors import GTRLError
+    from gtrl_common.errors import GTRLError  # robot: numpy-only at import
     from gtrl_jax.encoders import flax_layers as fl
 
     cfg = module.cfg

@@ -103,7 +103,7 @@ def check(condition: bool, message: str) -> None:
     if not condition:
         # Imported on failure only: the robot runtime imports the encoders but never
         # gtrl_common (numpy and the standard library only).
-        from gtrl_common.errors import GTRLError
+        from gtrl_common.errors import GTRLError  # robot: numpy-only at import
         raise GTRLError(message)
 
 

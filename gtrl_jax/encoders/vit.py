@@ -51,10 +51,10 @@ def check(cfg, image_shape=None) -> None:
 
 def flax_forward(module, obs, return_attention: bool = False):
     """The Flax ViT (`module`: its cfg, image_shape and optional attention perturbation)."""
-    import flax.linen as nn
+    import flax.linen as nn  # robot: numpy-only at import
     import jax.numpy as jnp
 
-    from gtrl_jax.encoders import flax_layers as fl
+    from gtrl_jax.encoders import flax_layers as fl  # robot: numpy-only at import
 
     cfg = module.cfg
     image, goal = fl.module_inputs(module, obs, NAME)
