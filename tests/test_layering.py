@@ -182,3 +182,129 @@ def test_commands_do_not_print_the_mjx_warp_probe(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "Failed to import" not in proc.stdout + proc.stderr
     assert proc.stdout.strip().endswith("done")
+
+
+# Library imports inside functions only where an optional dependency or start-up time needs
+# them; every other import is at the module's top. Top-level names an import inside a function
+# may have anywhere, with the reason:
+LAZY_ANYWHERE = {
+    "gymnasium": "optional: the gym extra",
+    "stable_baselines3": "optional: the sb3 extra",
+    "torch": "optional: the sb3 extra",
+    "imageio_ffmpeg": "optional: the video extra (MP4 only)",
+    "onnxruntime": "optional: the bench extra",
+    "ray": "optional: the cluster extra",
+    "matplotlib": "start-up: only when a figure is drawn (it picks its backend then)",
+    "tensorboardX": "start-up: only with --tensorboard",
+}
+# Heavy libraries: inside a function only in a module `gtrl --help` imports (START_UP), so that
+# the help and the flag errors print without loading them. An own module counts as heavy when
+# its import loads one of these that the importing module does not load.
+HEAVY = {"jax", "flax", "optax", "orbax", "mujoco", "scipy", "rliable", "arch", "networkx",
+         "PIL", "tqdm", "imageio", "pandas"}
+# The few other imports inside functions, with their reason.
+LAZY_EXCEPTIONS = {
+    ("envs.mjx_import", "mujoco"): "runs at import, inside the filter of mjx's probe messages",
+    ("gtrl_jax.attention_perturbation", "jax"): "numpy callers (eval/attention.py) need no jax",
+}
+REASON_TAGS = ("# optional:", "# start-up:", "# robot:", "# cycle:", "# quiet:")
+LAZY_PACKAGES = ("envs", "gtrl_jax", "gtrl_common", "train", "eval")
+
+
+def _start_up_modules() -> set[str]:
+    """Our modules that `gtrl --help` (every command's parser) imports."""
+    import subprocess
+    code = ("import sys, cli.main; cli.main.build_parser(); "
+            "print('\\n'.join(sorted(sys.modules)))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                          env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0, proc.stderr
+    return set(proc.stdout.split()) & OURS
+
+
+def _function_imports(tree):
+    """The import statements inside function bodies (each once)."""
+    seen = {}
+    for fn in ast.walk(tree):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(fn):
+                if isinstance(node, (ast.Import, ast.ImportFrom)):
+                    seen.setdefault(node.lineno, node)
+    return [seen[k] for k in sorted(seen)]
+
+
+def _import_targets(node) -> list[str]:
+    """The modules an import loads (`from envs import make_env`: envs' lazy export's module)."""
+    import envs
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names]
+    out = []
+    for a in node.names:
+        full = envs._EXPORTS.get(a.name) if node.module == "envs" else f"{node.module}.{a.name}"
+        out.append(full if full in OURS else node.module)
+    return out
+
+
+def _loads(module: str, paths: dict, memo: dict) -> set[str]:
+    """Top-level names of the third-party packages importing `module` loads (module level)."""
+    if module not in memo:
+        memo[module] = set()
+        parts = module.split(".")
+        todo = {".".join(parts[:i]) for i in range(1, len(parts))} & OURS
+        if module in paths:
+            todo |= _imports(paths[module], OURS, module_level=True)
+        out = set()
+        for m in todo:
+            if m in OURS or m.rsplit(".", 1)[0] in OURS:
+                out |= _loads(m if m in OURS else m.rsplit(".", 1)[0], paths, memo)
+            elif m.split(".")[0] not in sys.stdlib_module_names:
+                out.add(m.split(".")[0])
+        memo[module] = out
+    return memo[module]
+
+
+def _reason_comment(lines, node, previous) -> bool:
+    """A reason tag on the import, the line above it, on the first of its run of imports, or on
+    an import of the same package a few lines above (`import matplotlib; matplotlib.use(...)`)."""
+    first = node
+    for p in reversed(previous):
+        if p.end_lineno + 1 != first.lineno and not (
+                p.lineno >= node.lineno - 4 and _import_targets(p)[0].split(".")[0]
+                == _import_targets(node)[0].split(".")[0]):
+            break
+        first = p
+    text = lines[first.lineno - 2:node.end_lineno]
+    return any(tag in line for line in text for tag in REASON_TAGS)
+
+
+def test_imports_inside_functions_only_for_optional_or_heavy_libraries():
+    start_up = _start_up_modules()
+    paths, memo, bad = dict(_modules()), {}, []
+    robot = RUNTIME | ENCODER_FILES | {"gtrl_jax.encoders"}
+    for module, path in _modules():
+        if module.split(".")[0] not in LAZY_PACKAGES:
+            continue
+        lines = path.read_text().split("\n")
+        nodes = _function_imports(ast.parse(lines and "\n".join(lines)))
+        for i, node in enumerate(nodes):
+            targets = _import_targets(node)
+            top = targets[0].split(".")[0]
+            where = f"{path.relative_to(ROOT)}:{node.lineno} ({', '.join(targets)})"
+            if top in LAZY_ANYWHERE or (module, top) in LAZY_EXCEPTIONS:
+                ok = True
+            elif module in robot:          # numpy + stdlib at import (the robot runtime)
+                ok = top != "numpy" and top not in sys.stdlib_module_names
+            elif module in start_up:
+                mine = _loads(module, paths, memo)
+                ok = top in HEAVY if top not in OURS_TOP else \
+                    any((_loads(t, paths, memo) & HEAVY) - mine for t in targets)
+            else:
+                ok = False
+            if not ok:
+                bad.append(where + ": move it to the module's top")
+            elif not _reason_comment(lines, node, nodes[:i]):
+                bad.append(where + f": say why it is here ({', '.join(REASON_TAGS)})")
+    assert not bad, "imports inside functions:\n" + "\n".join(bad)
+
+
+OURS_TOP = set(LAZY_PACKAGES) | {"cli"}
