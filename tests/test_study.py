@@ -223,7 +223,7 @@ def test_demonstrations_are_collected_once_when_threads_ask_together(tmp_path, m
     monkeypatch.setattr(demonstrations, "collect", collect)
     monkeypatch.setattr(demonstrations, "save", save)
     monkeypatch.setattr(demonstrations, "load", lambda folder: str(folder))
-    monkeypatch.setattr("envs.expert.Expert", lambda env: None)
+    monkeypatch.setattr("eval.study.core.Expert", lambda env: None)
     study = Study(tmp_path / "s", scale("smoke"))
     study.open()
     got = []
