@@ -24,10 +24,14 @@ import math
 
 import numpy as np
 
+from eval.figures import save_figure
+from eval.study import stats
+from eval.study.stats import curve_band
+from train.run_log import read_csv
+
 
 def seed_curves(run_dir) -> dict:
     """{"env_steps" (C,), "episodes" (S, C) cumulative, "success" (S, C), "return" (S, C)}."""
-    from train.run_log import read_csv
     rows = read_csv(f"{run_dir}/metrics_per_seed.csv")
     steps = sorted({r["env_steps"] for r in rows})
     seeds = sorted({int(r["seed"]) for r in rows})
@@ -89,7 +93,6 @@ def efficiency(a: dict, b: dict) -> float:
 def efficiency_ci(a: dict, b: dict) -> dict:
     """Training efficiency of A over B (summaries) with its 95 % CI, in %: stats.compare of the
     per-seed AUCs, kind "ratio" ({"effect", "ci", "p_improvement", ...}, scaled to %)."""
-    from eval.study import stats
     out = stats.compare(a["auc_per_seed"], b["auc_per_seed"], kind="ratio")
     out["effect"] = 100.0 * out["effect"]
     out["ci"] = None if out["ci"] is None else [100.0 * c for c in out["ci"]]
@@ -99,12 +102,9 @@ def efficiency_ci(a: dict, b: dict) -> dict:
 def curves_figure(curves_by_method: dict, labels: dict, path, title: str) -> None:
     """2 x 2 figure: success and return vs env steps and vs episodes, the mean over seeds and
     its 95 % bootstrap CI band (stats.curve_band)."""
-    import matplotlib
+    import matplotlib  # start-up: matplotlib only when plotting
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from eval.figures import save_figure
-    from eval.study.stats import curve_band
+    import matplotlib.pyplot as plt  # start-up: matplotlib only when plotting
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.4))
     for i, (name, c) in enumerate(curves_by_method.items()):
