@@ -183,7 +183,7 @@ def objective_warnings(cfg: TrainConfig) -> list[str]:
     """Warnings about the objective a config sets (not errors: reproducing the reference code's
     setting is legitimate). One today: a discount under which driving on without arriving is
     worth more than arriving (envs.reward.horizon_values), checked for every agent's gamma."""
-    from envs.reward import horizon_values
+    from envs.reward import horizon_values  # start-up: gtrl --help imports this module (jax)
     out = []
     for gamma in sorted({rates["gamma"] for rates in cfg.agent_rates()}):
         v = horizon_values(cfg.env, gamma)
