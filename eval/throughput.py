@@ -23,6 +23,7 @@ import mujoco
 
 from envs import AutoReset, make_env, VmapWrapper
 from gtrl_common.errors import GTRLError
+from gtrl_common.machine import cpu_model
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -114,7 +115,8 @@ def environment_info() -> dict:
     info = {"jax": jax.__version__, "python": platform.python_version(),
             "platform": jax.default_backend(), "device": jax.devices()[0].device_kind,
             "device_count": jax.device_count(), "cpu_count": os.cpu_count(),
-            "machine": platform.machine(), "processor": platform.processor() or platform.machine()}
+            "machine": platform.machine(), "processor": platform.processor() or platform.machine(),
+            "cpu_model": cpu_model()}
     try:
         info["mujoco"] = mujoco.__version__
         info["mujoco_mjx"] = version("mujoco-mjx")

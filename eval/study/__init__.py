@@ -28,6 +28,7 @@ import time
 from eval.study.core import read_json, release_compiled, StageIncomplete, Study, write_json
 from eval.study.scales import overrides_of, scale as get_scale
 from gtrl_common.errors import GTRLError
+from gtrl_common.machine import cpu_model
 
 STAGE_ORDER = ("methods", "boxplot", "attention", "perturbation", "complexity", "ablation",
                "generalisation", "loop")
@@ -119,7 +120,8 @@ def _machine() -> dict:
     dev = jax.devices()[0]
     return {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
             "devices": jax.device_count(), "cpu": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "jax": jax.__version__, "python": platform.python_version()}
+            "cpu_model": cpu_model(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+            "python": platform.python_version()}
 
 
 __all__ = ["run_study", "STAGE_ORDER", "forget_evaluations"]

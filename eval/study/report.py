@@ -41,6 +41,19 @@ def _ci(x: dict, digits: int = 3) -> str:
     return f"{x['value']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
 
 
+def machine_line(m: dict) -> str:
+    """The machine of a study's meta by its hardware: "2-core AMD EPYC (Zen 4), no GPU" or
+    "NVIDIA H200 (16-core AMD EPYC (Zen 4) host)"; studies written before `cpu_model` was
+    recorded keep their platform words."""
+    cpu = m.get("cpu_model") or m.get("cpu", "unknown CPU")
+    platform_, _, kind = m.get("device", "").partition(": ")
+    if platform_ == "cpu":
+        return f"{m.get('cpu_count')}-core {cpu}, no GPU"
+    count = m.get("devices", 1)
+    gpus = f"{count} × {kind}" if count and count > 1 else kind or platform_
+    return f"{gpus} ({m.get('cpu_count')}-core {cpu} host)"
+
+
 def _verdict_blocks(results: dict, folder, world: str) -> list:
     header, rows = verdict.table(verdict.claims(results, folder, world))
     return [("h", "Verdict: the paper's claims at this scale"), ("p", verdict.RULE),
@@ -54,8 +67,7 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
     b = [("h", f"GTRL study — {meta['scale']} scale{' (changed sizes)' if changed else ''}, "
                f"world {meta['world']}"),
          ("p", f"Command: `{meta['command']}`; commit {meta['commit']}; machine: "
-               f"{meta['machine']['device']} ({meta['machine']['cpu_count']} CPU cores, "
-               f"{meta['machine']['cpu']}), jax {meta['machine']['jax']}. Every number here is "
+               f"{machine_line(meta['machine'])}, jax {meta['machine']['jax']}. Every number here is "
                f"this scale's ({scale.seeds} seeds x {scale.total_steps} env steps per method); "
                f"the paper's are beside them for comparison, not as claims of this scale."),
          *_verdict_blocks(results, folder, meta["world"]),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 import math
-import platform
 import shutil
 import time
 
@@ -23,6 +22,7 @@ from eval.figures import boxplot, save_figure
 from eval.perturbation import perturbation_boxplot, perturbation_study, RELATIVE, success_matrix
 from eval.planner_eval import evaluate_planner
 from gtrl_common import dataclass_flags
+from gtrl_common.machine import cpu_model
 from gtrl_jax import complexity as cx
 from gtrl_jax.compile_options import fast_compile_options
 from gtrl_jax.networks import make_networks
@@ -465,7 +465,7 @@ def complexity(study: Study) -> dict:
     d = study.stage_dir("complexity")
     dev = jax.devices()[0]
     out = {"device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
-           "cpu": platform.processor() or platform.machine(), "models": {},
+           "cpu": cpu_model(), "models": {},
            "paper": PAPER["complexity"], "paper_machine": "GTX 1660 SUPER",
            "methods_trained_at_once": _workers(study, len(METHODS))}
     for name in ("got_sac", "vit_sac"):
