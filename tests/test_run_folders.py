@@ -373,3 +373,25 @@ def test_the_progress_bar_starts_after_the_first_chunk(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "100/300" in err and "0/300" not in err.replace("100/300", "")
     logger.close()
+
+
+def test_a_lost_peer_is_not_called_a_bad_checkpoint(tmp_path, monkeypatch, smoke_run_dir):
+    """A collective failing in orbax because another process died (multi-process resume) must
+    reach the supervisor as a lost peer, not as "unreadable metadata: delete that folder" about
+    a good checkpoint; in a single-process run the same text is still the checkpoint's fault."""
+    from train import distributed
+    gloo = ValueError("UNKNOWN: Gloo AllGather failed: [pair.cc:547] Connection closed by peer")
+
+    def fail(*a, **k):
+        raise gloo
+
+    ckpt = checkpoint.Checkpoints(smoke_run_dir["dir"], read_only=True)
+    monkeypatch.setattr(ckpt._mngr, "restore", fail)
+    with pytest.raises(GTRLError, match="unreadable metadata"):      # one process: its fault
+        ckpt.read_meta()
+    monkeypatch.setattr(distributed.jax, "process_count", lambda: 2)
+    assert distributed.is_peer_loss(gloo) and not distributed.is_peer_loss(ValueError("bad json"))
+    with pytest.raises(ValueError, match="Gloo"):                     # two: the peer's
+        ckpt.read_meta()
+    with pytest.raises(ValueError, match="Gloo"):
+        ckpt.restore_params()

@@ -46,6 +46,7 @@ import orbax.checkpoint as ocp
 
 from gtrl_common.atomic import write_atomic
 from gtrl_common.errors import GTRLError
+from train.distributed import is_peer_loss
 
 CHECKSUMS = "gtrl-checksums.json"
 
@@ -252,6 +253,8 @@ class Checkpoints:
                 self._mngr.wait_until_finished()
             except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
                 _remove_partial(self.directory, chunk)
+                if is_peer_loss(e):   # a lost process, not a bad save: the supervisor says so
+                    raise
                 raise _save_error(self.directory / str(chunk), e, noise.getvalue()) from None
         if jax.process_index() == 0:     # once, after every process's shards are in
             try:
@@ -277,6 +280,8 @@ class Checkpoints:
             return self._mngr.restore(chunk, args=ocp.args.Composite(
                 meta=ocp.args.JsonRestore()))["meta"]
         except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
+            if is_peer_loss(e):   # a lost process, not a bad checkpoint: keep it
+                raise
             raise GTRLError(f"checkpoint {self.directory / str(chunk)} has unreadable metadata "
                             f"({type(e).__name__}: {e}); delete that folder to fall back to "
                             f"an older checkpoint") from None
@@ -302,6 +307,8 @@ class Checkpoints:
                 state=ocp.args.StandardRestore(target)))
             flat = out["state"]
         except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one
+            if is_peer_loss(e):   # a lost process, not a bad checkpoint: keep it
+                raise
             raise GTRLError(f"checkpoint {where} is corrupt or incomplete ({type(e).__name__}: "
                             f"{str(e).splitlines()[0][:300] if str(e) else ''}); delete that "
                             f"folder to resume from an older one, or start a new run "
@@ -331,6 +338,8 @@ class Checkpoints:
             params = self._mngr.restore(chunk, args=ocp.args.Composite(
                 params=ocp.args.StandardRestore()))["params"]
         except Exception as e:  # noqa: BLE001
+            if is_peer_loss(e):   # a lost process, not a bad checkpoint: keep it
+                raise
             raise GTRLError(f"checkpoint {self.directory / str(chunk)} has no readable params "
                             f"({type(e).__name__}); delete it or use an older one") from None
         return params, meta

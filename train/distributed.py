@@ -132,13 +132,19 @@ def watch_parent() -> None:
     threading.Thread(target=watch, daemon=True, name="gtrl-watch-parent").start()
 
 
+def is_peer_loss(error: BaseException) -> bool:
+    """Whether an exception is a collective or the coordination service failing because
+    another process of a multi-process run is gone (never in a single-process run)."""
+    return jax.process_count() > 1 and bool(_PEER_LOSS.search(f"{type(error).__name__} {error}"))
+
+
 def lost_peer(error: BaseException) -> None:
     """End this process after an unexpected exception: a collective that failed because
     another process is gone is reported once, by the supervisor (after a pause in which the
     runtime's own abort, which names that process, usually arrives); anything else is a bug
     and keeps its traceback."""
     text = (str(error).strip().splitlines() or [type(error).__name__])[0][:300]
-    if not _PEER_LOSS.search(f"{type(error).__name__} {error}"):
+    if not is_peer_loss(error):
         traceback.print_exc()
         exit_now(1)
     print(f"{_LOST} {text}", file=sys.stderr, flush=True)
