@@ -54,7 +54,7 @@ def horizon_values(cfg, gamma: float) -> dict[str, float]:
     goal_max_distance, collecting r_a + r_h every step and goal_reward on the last. When the
     first exceeds the second, a policy that roams without arriving beats one that arrives (the
     reference code's gamma = 0.999 with v_max = 1 m/s: 1000 against about 420), and SAC learns to
-    avoid goals once it can avoid walls. Plain floats, so tests and config checks need no jax.
+    avoid goals once it can avoid walls. Plain floats (no arrays), for config checks.
     """
     step = cfg.v_max * cfg.dt
     steps = max(1, math.ceil((cfg.goal_max_distance - cfg.goal_radius) / step))
