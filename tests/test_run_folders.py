@@ -5,6 +5,7 @@ import errno
 import json
 import os
 import pathlib
+import re
 import shutil
 import signal
 import subprocess
@@ -197,7 +198,13 @@ def test_a_file_size_limit_is_one_line(tmp_path):
                           env={**os.environ, "JAX_PLATFORMS": "cpu", "GTRL_COMPILE_CACHE": "off"})
     assert proc.returncode == 1, proc.stderr[-3000:]
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "File too large" in lines[0] and "start afresh" in lines[0], proc.stderr[:4000]
+    assert len(lines) == 1 and "File too large" in lines[0], proc.stderr[:4000]
+    # which checkpoint first outgrows the limit depends on how well its arrays compress: the one
+    # line names the way on either way (afresh when none was kept, else resume from the last)
+    kept = re.search(r"checkpoint (\d+) is intact: continue with `gtrl train --out .* --resume`", lines[0])
+    assert kept or "start afresh" in lines[0], lines[0]
+    if kept:
+        assert (out / "checkpoints" / kept.group(1)).is_dir()
     # the run said what it runs and that it compiles (no progress bar at 0 %)
     assert "config:" in proc.stdout and "compiling" in proc.stdout
 
