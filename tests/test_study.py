@@ -71,6 +71,9 @@ def test_smoke_study_end_to_end(tmp_path, capsys):
     page = (out / "report.html").read_text()
     assert page.count("data:image/png;base64,") == len(pngs)
     t = results["stages"]["methods"]["table"]
+    # runs named within the study folder: a committed results.json names no machine's folder
+    assert results["stages"]["methods"]["runs"]["got_sac"] == "runs/shared/got_sac"
+    assert str(out) not in json.dumps(results["stages"])
     assert set(t) == {"got_sac", "vit_sac", "convnet_sac", "gtrl"}
     for row in results["stages"]["boxplot"]["per_seed_success"].values():
         assert all(0.0 <= v <= 1.0 for v in row)

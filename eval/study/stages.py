@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 import math
+import os
 import shutil
 import time
 
@@ -96,7 +97,8 @@ def _run_record(study: Study, layout: str, name: str, run) -> dict:
     updates = _updates_per_chunk(read_csv(f"{run}/metrics.csv"), cfg)
     alpha = _per_seed_column(run, "alpha", c)
     settle = alpha_settled(alpha, updates, cfg.sac.alpha_lr)
-    return {"run": str(run), "layout": layout, "seeds": int(c["success"].shape[0]),
+    # relative to the study folder: results.json names no folder of the machine it ran on
+    return {"run": os.path.relpath(run, study.out), "layout": layout, "seeds": int(c["success"].shape[0]),
             "summary": curve_lib.summary(c), "updates_per_agent": int(updates[-1]),
             "final_alpha": alpha[:, -1].tolist(), **settle,
             "curves": {"env_steps": c["env_steps"].tolist(), "updates": updates.tolist(),
