@@ -3,6 +3,7 @@ flipped bytes in a checkpoint, a full disk; every failure is one line, never a t
 import csv
 import errno
 import json
+import math
 import os
 import pathlib
 import re
@@ -402,3 +403,11 @@ def test_a_lost_peer_is_not_called_a_bad_checkpoint(tmp_path, monkeypatch, smoke
         ckpt.read_meta()
     with pytest.raises(ValueError, match="Gloo"):
         ckpt.restore_params()
+
+
+def test_training_seconds_add_up_the_pieces_of_a_resumed_run():
+    # wall_s counts from each piece's process start: 10, 20 | resumed: 5, 15 | rebuilt row: NaN
+    rows = [{"wall_s": w} for w in (10.0, 20.0, 5.0, 15.0, math.nan)]
+    assert run_log.training_seconds(rows) == 35.0
+    assert run_log.training_seconds([{"wall_s": 7.5}]) == 7.5
+    assert run_log.training_seconds([]) == 0.0

@@ -73,6 +73,9 @@ def test_smoke_study_end_to_end(tmp_path, capsys):
     t = results["stages"]["methods"]["table"]
     # runs named within the study folder: a committed results.json names no machine's folder
     assert results["stages"]["methods"]["runs"]["got_sac"] == "runs/shared/got_sac"
+    runs = [r for lay in results["stages"]["methods"]["by_layout"].values() for r in lay.values()]
+    assert all(r["train_wall_s"] > 0 for r in runs)
+    assert f"(its {len(runs)} training runs: " in report
     assert str(out) not in json.dumps(results["stages"])
     assert set(t) == {"got_sac", "vit_sac", "convnet_sac", "gtrl"}
     for row in results["stages"]["boxplot"]["per_seed_success"].values():

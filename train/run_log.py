@@ -176,6 +176,20 @@ def summary_row(rows: list[dict], steps_per_s: float, updates_per_s: float, wall
     return out
 
 
+def training_seconds(rows: list[dict]) -> float:
+    """Wall seconds a run trained for, over all its pieces: `wall_s` counts from the start of
+    the process that logged the row, so it falls back where a resumed piece begins; the total is
+    the sum of each piece's last value (rows rebuilt without timings, NaN, are skipped)."""
+    total, last = 0.0, 0.0
+    for w in (float(r["wall_s"]) for r in rows):
+        if not math.isfinite(w):
+            continue
+        if w < last:                    # a resumed piece started: the one before ended at `last`
+            total += last
+        last = w
+    return total + last
+
+
 def recover_missing(run_dir, start_chunk: int) -> list[str]:
     """Before a run resumes at `start_chunk`: rebuild a missing metrics.csv from
     metrics_per_seed.csv; for rows that are lost (the per-seed file, or both, missing) note

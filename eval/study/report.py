@@ -71,8 +71,7 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
                f"this scale's ({scale.seeds} seeds x {scale.total_steps} env steps per method); "
                f"the paper's are beside them for comparison, not as claims of this scale."),
          *_verdict_blocks(results, folder, meta["world"]),
-         ("table", ["stage", "wall time"], [[s, f"{r.get('wall_s', math.nan):.0f} s"]
-                                            for s, r in results.items()])]
+         ("table", ["stage", "wall time"], [[s, _stage_time(s, r)] for s, r in results.items()])]
     if changed:
         b.insert(2, ("p", f"This study changes the {meta['scale']} scale's sizes: "
                           + ", ".join(f"{k} = {v!r}" for k, v in changed.items())
@@ -341,6 +340,17 @@ def performance_profile_figure(folder, world: str, names) -> bool:
     save_figure(fig, pathlib.Path(folder) / PROFILE)
     plt.close(fig)
     return True
+
+
+def _stage_time(stage: str, result: dict) -> str:
+    """A stage's wall time; for `methods` also its runs' training time (summed over runs, each
+    over all its pieces), which a resumed or re-run stage's own wall time leaves out."""
+    text = f"{result.get('wall_s', math.nan):.0f} s"
+    runs = [r for layout in result.get("by_layout", {}).values() for r in layout.values()]
+    if stage == "methods" and runs and all("train_wall_s" in r for r in runs):
+        hours = sum(r["train_wall_s"] for r in runs) / 3600
+        text += f" (its {len(runs)} training runs: {hours:.1f} h, summed over the runs)"
+    return text
 
 
 def write_report(study, results: dict, meta: dict):

@@ -28,7 +28,7 @@ from gtrl_jax import complexity as cx
 from gtrl_jax.compile_options import fast_compile_options
 from gtrl_jax.networks import make_networks
 from gtrl_jax.runtime import frame_stack, inference
-from train.run_log import read_csv
+from train.run_log import read_csv, training_seconds
 
 # The paper's numbers, beside which the study reports its own.
 PAPER = {
@@ -94,13 +94,15 @@ def _run_record(study: Study, layout: str, name: str, run) -> dict:
     the temperature alpha (per seed over the chunks; whether it settled)."""
     c = curve_lib.seed_curves(run)
     cfg = study.method_config(name, layout)
-    updates = _updates_per_chunk(read_csv(f"{run}/metrics.csv"), cfg)
+    rows = read_csv(f"{run}/metrics.csv")
+    updates = _updates_per_chunk(rows, cfg)
     alpha = _per_seed_column(run, "alpha", c)
     settle = alpha_settled(alpha, updates, cfg.sac.alpha_lr)
     # relative to the study folder: results.json names no folder of the machine it ran on
     return {"run": os.path.relpath(run, study.out), "layout": layout, "seeds": int(c["success"].shape[0]),
             "summary": curve_lib.summary(c), "updates_per_agent": int(updates[-1]),
             "final_alpha": alpha[:, -1].tolist(), **settle,
+            "train_wall_s": training_seconds(rows),
             "curves": {"env_steps": c["env_steps"].tolist(), "updates": updates.tolist(),
                        "success": c["success"].tolist(), "return": c["return"].tolist(),
                        "alpha": alpha.tolist(),
@@ -485,7 +487,7 @@ def complexity(study: Study) -> dict:
         numpy_ms = _median_ms(lambda: policy.act_normalized(image[0], obs["goal"][0]),
                               study.scale.timing_calls)
         rows = read_csv(run / "metrics.csv")
-        train_h = rows[-1]["wall_s"] / rows[-1]["env_steps"] * 1e5 / 3600
+        train_h = training_seconds(rows) / rows[-1]["env_steps"] * 1e5 / 3600
         out["models"][name] = {
             "params_actor": report["params"]["actor"], "macs_actor": report["per_sample"]["actor"]["macs"],
             # every token through every block, as the paper's model is written and counted
