@@ -133,11 +133,11 @@ CPU_RELAXED = (
     "2 procedural worlds",
     "ablation: GTRL with 4/8 heads x 2/4 blocks, 1 seed x 4,096 updates each (paper: "
     "3 x 3 combinations, full runs): early learning only",
-    "the 150-minute budget: the study is about 4.5 h on 2 cores (GoT-SAC's 5 seeds x 30,720 "
-    "updates train in 59 min in the shared layout and 77 min in the separate one, side by "
-    "side; the 8x8 grid's 65 x 65 attention with 4-wide heads is most of an update); it runs "
-    "in pieces with --budget-minutes (it resumes), GoT-SAC and ViT-SAC under both layouts "
-    "first",
+    "the 150-minute budget: the study takes about 3 h 40 min on 2 cores, 3 h 10 min of it "
+    "training (GoT-SAC's 5 seeds x 30,720 updates train in 61 min in the shared layout and "
+    "100 min in the separate one, side by side; the 8x8 grid's 65 x 65 attention with 4-wide "
+    "heads is most of an update); it runs in pieces with --budget-minutes (it resumes), "
+    "GoT-SAC and ViT-SAC under both layouts first",
 )
 
 SCALES = {
