@@ -89,6 +89,14 @@ def _method_runs(study: Study) -> list[tuple[str, str]]:
                     for layout in study.layouts]
 
 
+def _seeds_text(study: Study) -> str:
+    """'5 seeds per method', or each method's count where they differ ('seeds: GoT-SAC 5, ...')."""
+    counts = {m: study.seeds_of(m) for m in METHODS}
+    if len(set(counts.values())) == 1:
+        return f"{counts[METHODS[0]]} seeds per method"
+    return "seeds: " + ", ".join(f"{LABELS[m].split(' (')[0]} {n}" for m, n in counts.items())
+
+
 def _run_record(study: Study, layout: str, name: str, run) -> dict:
     """One run's curves (against env steps and SAC updates), summary, updates per agent and
     the temperature alpha (per seed over the chunks; whether it settled)."""
@@ -165,13 +173,11 @@ def methods(study: Study) -> dict:
             "got_vs_vit_pct": curve_lib.efficiency(table["got_sac"], table["vit_sac"]),
             "got_vs_convnet_pct": curve_lib.efficiency(table["got_sac"], table["convnet_sac"]),
             "gtrl_vs_got_pct": curve_lib.efficiency(table["gtrl"], table["got_sac"])}
-        seeds = sorted({study.seeds_of(m) for m in METHODS})
         figure = "learning_curves.png" if layout == study.layouts[0] else \
             f"learning_curves_{layout}.png"
         curve_lib.curves_figure(curves, LABELS, d / figure,
                                 f"{study.world}, {study.scale.name} scale, {LAYOUT_LABELS[layout]}, "
-                                f"{'/'.join(map(str, seeds))} seeds per method (training "
-                                f"episodes, stochastic policy)")
+                                f"{_seeds_text(study)} (training episodes, stochastic policy)")
     _updates_figure(by_layout, d / "alpha_and_updates.png",
                     f"{study.world}, {study.scale.name} scale: against SAC updates per agent")
     first = study.layouts[0]
