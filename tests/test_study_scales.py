@@ -219,14 +219,8 @@ def test_a_flat_sac_field_in_a_study_setting_or_folder_is_the_groups(tmp_path):
         Study(tmp_path / "s", scale("smoke", {"train.sac.actor_lr": 1e-4})).open()
 
 
-def test_the_learning_curves_title_names_each_methods_seeds_where_they_differ():
-    from types import SimpleNamespace
-
-    from eval.study import stages
+def test_the_seed_counts_are_named_per_method_where_they_differ():
+    from eval.study.core import seeds_text
     from eval.study.scales import scale
-
-    def study(name):
-        sc = scale(name)
-        return SimpleNamespace(seeds_of=lambda m: int(sc.method_seeds.get(m, sc.seeds)))
-    assert stages._seeds_text(study("cpu")) == "seeds: GoT-SAC 5, ViT-SAC 5, ConvNet-SAC 2, GTRL 2"
-    assert stages._seeds_text(study("demo")) == "3 seeds per method"
+    assert seeds_text(scale("cpu")) == "seeds: GoT-SAC 5, ViT-SAC 5, ConvNet-SAC 2, GTRL 2"
+    assert seeds_text(scale("demo")) == "3 seeds per method"

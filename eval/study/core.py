@@ -202,6 +202,15 @@ class Study:
         return self.trained(f"{layout}/{name}", cfg, init)
 
 
+def seeds_text(scale) -> str:
+    """'5 seeds per method', or each method's count where they differ ('seeds: GoT-SAC 5, ...')
+    of a StudyScale."""
+    counts = {m: int(scale.method_seeds.get(m, scale.seeds)) for m in METHODS}
+    if len(set(counts.values())) == 1:
+        return f"{counts[METHODS[0]]} seeds per method"
+    return "seeds: " + ", ".join(f"{LABELS[m].split(' (')[0]} {n}" for m, n in counts.items())
+
+
 def release_compiled() -> None:
     """Drop every compiled program this process holds: the training programs, the evaluation
     rollouts and jax's own caches. Each compiled CPU executable keeps its code in memory maps of

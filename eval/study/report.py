@@ -16,7 +16,7 @@ import numpy as np
 from eval.figures import save_figure
 from eval.perturbation import LABELS as RULES
 from eval.study import stats, verdict
-from eval.study.core import LABELS
+from eval.study.core import LABELS, seeds_text
 from eval.study.curves import efficiency, efficiency_ci
 from eval.study.design_report import design_blocks, fmt as _f, layout_blocks
 from gtrl_common.atomic import write_atomic
@@ -68,7 +68,7 @@ def blocks(results: dict, meta: dict, scale, folder=None) -> list:
                f"world {meta['world']}"),
          ("p", f"Command: `{meta['command']}`; commit {meta['commit']}; machine: "
                f"{machine_line(meta['machine'])}, jax {meta['machine']['jax']}. Every number here is "
-               f"this scale's ({scale.seeds} seeds x {scale.total_steps} env steps per method); "
+               f"this scale's ({seeds_text(scale)}; {scale.total_steps} env steps per agent); "
                f"the paper's are beside them for comparison, not as claims of this scale."),
          *_verdict_blocks(results, folder, meta["world"]),
          ("table", ["stage", "wall time"], [[s, _stage_time(s, r)] for s, r in results.items()])]

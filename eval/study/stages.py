@@ -18,7 +18,7 @@ from eval import attention as att, goal_attention as goal_att, loop_navigation a
 from eval.evaluate import evaluate_expert, evaluate_imitation
 from eval.study import curves as curve_lib, design, stats
 from eval.study.core import (LABELS, LAYOUT_LABELS, METHODS, Study, agents, read_json,
-                             release_compiled, write_json, policy_file)
+                             release_compiled, seeds_text, write_json, policy_file)
 from eval.figures import boxplot, save_figure
 from eval.perturbation import perturbation_boxplot, perturbation_study, RELATIVE, success_matrix
 from eval.planner_eval import evaluate_planner
@@ -87,14 +87,6 @@ def _method_runs(study: Study) -> list[tuple[str, str]]:
     first = [(layout, m) for m in ("got_sac", "vit_sac") for layout in study.layouts]
     return first + [(layout, m) for m in METHODS if m not in ("got_sac", "vit_sac")
                     for layout in study.layouts]
-
-
-def _seeds_text(study: Study) -> str:
-    """'5 seeds per method', or each method's count where they differ ('seeds: GoT-SAC 5, ...')."""
-    counts = {m: study.seeds_of(m) for m in METHODS}
-    if len(set(counts.values())) == 1:
-        return f"{counts[METHODS[0]]} seeds per method"
-    return "seeds: " + ", ".join(f"{LABELS[m].split(' (')[0]} {n}" for m, n in counts.items())
 
 
 def _run_record(study: Study, layout: str, name: str, run) -> dict:
@@ -177,7 +169,7 @@ def methods(study: Study) -> dict:
             f"learning_curves_{layout}.png"
         curve_lib.curves_figure(curves, LABELS, d / figure,
                                 f"{study.world}, {study.scale.name} scale, {LAYOUT_LABELS[layout]}, "
-                                f"{_seeds_text(study)} (training episodes, stochastic policy)")
+                                f"{seeds_text(study.scale)} (training episodes, stochastic policy)")
     _updates_figure(by_layout, d / "alpha_and_updates.png",
                     f"{study.world}, {study.scale.name} scale: against SAC updates per agent")
     first = study.layouts[0]
