@@ -93,7 +93,10 @@ def test_missing_stages_are_not_run_and_the_report_starts_with_the_table():
             "machine": {"device": "cpu", "cpu_count": 2, "cpu": "x86", "jax": "0.10"}}
 
     class Scale:
-        seeds, total_steps, method_seeds = 2, 200, {}
+        seeds, total_steps = 2, 200
+
+        def seeds_of(self, name):
+            return self.seeds
 
     b = blocks(methods_result(got=[0.8] * 5, vit=[0.3] * 5), meta, Scale())
     headings = [x[1] for x in b if x[0] == "h"]

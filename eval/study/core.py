@@ -112,7 +112,7 @@ class Study:
 
     def seeds_of(self, name: str) -> int:
         """Training seeds of a method (StudyScale.method_seeds, else StudyScale.seeds)."""
-        return int(self.scale.method_seeds.get(name, self.scale.seeds))
+        return self.scale.seeds_of(name)
 
     def method_config(self, name: str, layout: str | None = None, **model):
         """The TrainConfig of one of METHODS under a critic layout (default: the first)."""
@@ -205,7 +205,7 @@ class Study:
 def seeds_text(scale) -> str:
     """'5 seeds per method', or each method's count where they differ ('seeds: GoT-SAC 5, ...')
     of a StudyScale."""
-    counts = {m: int(scale.method_seeds.get(m, scale.seeds)) for m in METHODS}
+    counts = {m: scale.seeds_of(m) for m in METHODS}
     if len(set(counts.values())) == 1:
         return f"{counts[METHODS[0]]} seeds per method"
     return "seeds: " + ", ".join(f"{LABELS[m].split(' (')[0]} {n}" for m, n in counts.items())

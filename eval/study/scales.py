@@ -107,6 +107,10 @@ class StudyScale:
                 raise GTRLError(f"method_seeds: expected {{method: seeds >= 1}} with a method "
                                 f"of {list(METHODS)}, got {name!r}: {n!r}")
 
+    def seeds_of(self, name: str) -> int:
+        """Training seeds of one of METHODS (method_seeds, else seeds)."""
+        return int(self.method_seeds.get(name, self.seeds))
+
 
 _TINY = dict(grid=(4, 4), dim=8, blocks=1, heads=1, head_dim=8, mlp_dim=16,
              actor_hidden=(16, 16), critic_hidden=(16, 8), conv_channels=(4, 8), conv_kernel=3,
