@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib
-import os
 import pathlib
 import pkgutil
 import sys
@@ -101,26 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def quiet_native_closed_loop_reports(hook=None):
-    """An excepthook that drops the one report no command can act on: tensorstore calling
-    `loop.call_soon_threadsafe` from its own threads for writes that finish after orbax closed
-    the save's event loop (a save that failed, e.g. on a full disk or a file-size limit), which
-    it prints through sys.excepthook; the command's own one-line error follows. Anything else,
-    also an 'Event loop is closed' raised from Python code, goes to `hook` (default: the current)."""
-    hook = hook or sys.excepthook
-
-    def excepthook(kind, value, tb):
-        native = tb is not None and tb.tb_frame.f_code.co_name == "call_soon_threadsafe" \
-            and tb.tb_frame.f_code.co_filename.endswith(os.path.join("asyncio", "base_events.py"))
-        if not (kind is RuntimeError and str(value) == "Event loop is closed" and native):
-            hook(kind, value, tb)
-    excepthook.quiet_closed_loop = True
-    return excepthook
-
-
 def main(argv: list[str] | None = None) -> int:
-    if not getattr(sys.excepthook, "quiet_closed_loop", False):    # (main runs again in tests)
-        sys.excepthook = quiet_native_closed_loop_reports()
     args, unknown = build_parser().parse_known_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)   # (a command may re-run itself)
     if unknown:                     # the subcommand's own error line, not the top-level one

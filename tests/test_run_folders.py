@@ -411,23 +411,3 @@ def test_training_seconds_add_up_the_pieces_of_a_resumed_run():
     assert run_log.training_seconds(rows) == 35.0
     assert run_log.training_seconds([{"wall_s": 7.5}]) == 7.5
     assert run_log.training_seconds([]) == 0.0
-
-
-def test_only_native_closed_loop_reports_are_dropped_from_the_excepthook():
-    import asyncio
-
-    from cli.main import quiet_native_closed_loop_reports
-    seen = []
-    hook = quiet_native_closed_loop_reports(lambda kind, value, tb: seen.append(str(value)))
-    loop = asyncio.new_event_loop()
-    loop.close()
-    try:
-        loop.call_soon_threadsafe(print)
-    except RuntimeError as e:
-        error = e
-    # as tensorstore's threads report it: the traceback starts in call_soon_threadsafe
-    hook(RuntimeError, error, error.__traceback__.tb_next)
-    assert seen == []
-    hook(RuntimeError, error, error.__traceback__)      # raised from Python code: reported
-    hook(ValueError, ValueError("x"), None)
-    assert seen == ["Event loop is closed", "x"]
