@@ -198,7 +198,15 @@ def test_a_file_size_limit_is_one_line(tmp_path):
                           capture_output=True, text=True, timeout=600,
                           env={**os.environ, "JAX_PLATFORMS": "cpu", "GTRL_COMPILE_CACHE": "off"})
     assert proc.returncode == 1, proc.stderr[-3000:]
-    lines = proc.stderr.strip().splitlines()
+    # known and not ours: tensorstore's threads, finishing writes after orbax closed the failed
+    # save's event loop, sometimes print this traceback (from native code) before our line
+    closed_loop = re.compile(r"Traceback \(most recent call last\):\n"
+                             r"  File \"[^\"]*asyncio/base_events\.py\", line \d+, in call_soon_threadsafe\n"
+                             r"    self\._check_closed\(\)\n"
+                             r"  File \"[^\"]*asyncio/base_events\.py\", line \d+, in _check_closed\n"
+                             r"    raise RuntimeError\('Event loop is closed'\)\n"
+                             r"RuntimeError: Event loop is closed\n")
+    lines = closed_loop.sub("", proc.stderr).strip().splitlines()
     assert len(lines) == 1 and "File too large" in lines[0], proc.stderr[:4000]
     # which checkpoint first outgrows the limit depends on how well its arrays compress: the one
     # line names the way on either way (afresh when none was kept, else resume from the last)
